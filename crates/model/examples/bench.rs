@@ -16,6 +16,9 @@ mod shared;
 
 use std::time::Instant;
 
+use burn::grad_clipping::GradientClippingConfig;
+use burn::optim::decay::WeightDecayConfig;
+use burn::optim::{AdamConfig, GradientsParams};
 use burn::prelude::*;
 use burn::tensor::Distribution;
 use cfi2p_model::coarse::CoarseInput;
@@ -25,6 +28,10 @@ use cfi2p_model::fine::{
 };
 use cfi2p_model::weights::{load_state_dict, num_parameters};
 use cfi2p_model::{Backend, StateDict};
+
+// the binaries' allocator (see `cfi2p_model::alloc`): the numbers are theirs
+#[global_allocator]
+static GLOBAL: cfi2p_model::alloc::MiMalloc = cfi2p_model::alloc::MiMalloc;
 
 fn peak_rss_mib() -> f64 {
     std::fs::read_to_string("/proc/self/status")
@@ -45,6 +52,7 @@ fn arg(name: &str) -> Option<String> {
 }
 
 fn main() {
+    cfi2p_model::alloc::keep_freed_pages();
     let backend: Backend = arg("--backend").map_or(Backend::Flex, |b| b.parse().expect("backend"));
     let runs: usize = arg("--runs").map_or(3, |r| r.parse().expect("runs"));
     let train_batches: Vec<usize> = arg("--train-batches")
@@ -101,6 +109,21 @@ fn main() {
     );
     println!("parameters: {}", num_parameters(&model));
 
+    let only = arg("--only");
+    if only.as_deref() != Some("train") {
+        bench_eval(&model, &config, &input, runs);
+    }
+    if only.as_deref() != Some("eval") {
+        bench_train(&config, &input, &device, &train_batches);
+    }
+}
+
+fn bench_eval(
+    model: &cfi2p_model::fine::FineI2P,
+    config: &FineI2PConfig,
+    input: &FineInput,
+    runs: usize,
+) {
     let (mut t_coarse, mut t_fine, mut t_extract) = (Vec::new(), Vec::new(), Vec::new());
     let mut candidates = 0;
     let mut kept = 0;
@@ -187,12 +210,94 @@ fn main() {
     println!(
         "fine breakdown: features {t_feat:.3} s, sampling+gather {t_sample:.3} s, masked blocks + OT {t_match:.3} s (of which OT alone {t_ot:.3} s)"
     );
+}
 
-    // coarse training step: forward + backward on an autodiff device (no optimizer step: the
-    // model crate has no `optim` feature; the trainer adds Adam)
+/// Forward and backward time of each coarse part on its own (the backward of its output's sum).
+fn train_breakdown(config: &FineI2PConfig, input: &FineInput, device: &Device, b: usize) {
     let ad = device.clone().autodiff();
-    for &b in &train_batches {
-        let coarse = config.coarse.clone().init(&ad);
+    let coarse = config.coarse.clone().init(&ad);
+    let x = &input.coarse;
+    let img = Tensor::cat(vec![x.img.clone(); b], 0).autodiff();
+    let rep = |t: Tensor<3>| Tensor::cat(vec![t; b], 0).autodiff();
+    let time = |name: &str, f: &dyn Fn() -> Tensor<3>| {
+        let _ = f().sum().backward(); // warm-up: first-touch page faults are not the op's cost
+        let t = Instant::now();
+        let y = f();
+        let _ = y.clone().into_data();
+        let t_fwd = t.elapsed().as_secs_f64();
+        let _ = y.sum().backward();
+        println!(
+            "{name}: forward {t_fwd:.3} s, backward {:.3} s",
+            t.elapsed().as_secs_f64() - t_fwd
+        );
+    };
+    let emb = &coarse.img_transformer.embeddings;
+    time("image CNN", &|| emb.mini_resnet.forward(img.clone()).flatten(2, 3));
+    let feat = emb.mini_resnet.forward(img.clone()).detach().require_grad();
+    time("patch conv + embed", &|| emb.embed(emb.patch_conv(feat.clone())));
+    let tokens = emb.embed(emb.patch_conv(feat.clone())).detach().require_grad();
+    time("image SA", &|| {
+        let mut t = tokens.clone();
+        for block in &coarse.img_transformer.sa_encoder_layers {
+            t = block.forward(t.clone(), t);
+        }
+        t
+    });
+    time("point side", &|| {
+        coarse
+            .pt_transformer
+            .forward(
+                rep(x.pc.clone()),
+                rep(x.node.clone()),
+                Tensor::cat(vec![x.pt2node.clone(); b], 0).autodiff(),
+            )
+            .proxy
+    });
+    let full = coarse.forward(CoarseInput {
+        img: img.clone(),
+        pc: rep(x.pc.clone()),
+        node: rep(x.node.clone()),
+        pt2node: Tensor::cat(vec![x.pt2node.clone(); b], 0).autodiff(),
+    });
+    let img_proxy = full.img_proxy.detach().require_grad();
+    let pt_proxy = full.pt_proxy.detach().require_grad();
+    time("6 rounds (timed as 6 more rounds) + OT", &|| {
+        let (mut ip, mut pp) = (img_proxy.clone(), pt_proxy.clone());
+        for r in 0..coarse.p2i_ca_layers.len() {
+            ip = coarse.p2i_ca_layers[r].forward(ip, pp.clone());
+            pp = coarse.i2p_ca_layers[r].forward(pp, ip.clone());
+            ip = coarse.img_sa_layers[r].forward(ip.clone(), ip);
+            pp = coarse.pt_sa_layers[r].forward(pp.clone(), pp);
+        }
+        let s = ip.matmul(pp.swap_dims(1, 2));
+        cfi2p_model::matching::log_optimal_transport(
+            s,
+            coarse.bin_score.val(),
+            coarse.sinkhorn_iters,
+        )
+    });
+}
+
+fn bench_train(
+    config: &FineI2PConfig,
+    input: &FineInput,
+    device: &Device,
+    train_batches: &[usize],
+) {
+    if std::env::args().any(|a| a == "--breakdown") {
+        train_breakdown(config, input, device, train_batches[0]);
+    }
+    // coarse training step as the trainer runs it (spec §4.1): forward, backward, Adam with
+    // L2 decay 1e-6 and value clipping 1.0; one untimed step first so the allocator is warm.
+    let ad = device.clone().autodiff();
+    for &b in train_batches {
+        let mut coarse = config.coarse.clone().init(&ad);
+        let mut optim = AdamConfig::new()
+            .with_beta_1(0.9)
+            .with_beta_2(0.99)
+            .with_weight_decay(Some(WeightDecayConfig::new(1e-6)))
+            .with_grad_clipping(Some(GradientClippingConfig::Value(1.0)))
+            .init();
         let rep = |t: Tensor<3>| Tensor::cat(vec![t; b], 0);
         let x = &input.coarse;
         let batch = CoarseInput {
@@ -201,11 +306,25 @@ fn main() {
             node: rep(x.node.clone()).autodiff(),
             pt2node: Tensor::cat(vec![x.pt2node.clone(); b], 0).autodiff(),
         };
-        let t = Instant::now();
-        let out = coarse.forward(batch);
-        let loss = out.log_assign.mean();
-        let _grads = loss.backward();
-        println!("| coarse training step fwd+bwd, B = {b} | {:.3} s |", t.elapsed().as_secs_f64());
+        for step in 0..2 {
+            let t = Instant::now();
+            let out = coarse.forward(batch.clone());
+            let loss = out.log_assign.mean();
+            let _ = loss.clone().into_data();
+            let t_fwd = t.elapsed().as_secs_f64();
+            let grads = GradientsParams::from_grads(loss.backward(), &coarse);
+            let t_bwd = t.elapsed().as_secs_f64() - t_fwd;
+            coarse = optim.step(1e-3, coarse, grads);
+            let total = t.elapsed().as_secs_f64();
+            let what = if step == 0 { "warm-up" } else { "timed" };
+            println!(
+                "{what} step B = {b}: forward {t_fwd:.3} s, backward {t_bwd:.3} s, Adam {:.3} s",
+                total - t_fwd - t_bwd
+            );
+            if step == 1 {
+                println!("| coarse training step fwd+bwd+Adam, B = {b} | {total:.3} s |");
+            }
+        }
         println!("peak RSS after B = {b}: {:.0} MiB", peak_rss_mib());
     }
 }

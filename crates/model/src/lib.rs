@@ -20,6 +20,7 @@
 //! Rust field names are the PyTorch attribute names, so an official `state_dict` loads through
 //! the small key map documented in [`weights`].
 
+pub mod alloc;
 pub mod backend;
 pub mod checkpoint;
 pub mod coarse;

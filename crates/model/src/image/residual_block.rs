@@ -1,9 +1,8 @@
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
 use burn::prelude::*;
-use burn::tensor::activation::leaky_relu;
 
-use crate::ops::batch_norm;
+use crate::ops::{batch_norm, leaky_relu};
 
 /// LeakyReLU slope used by every residual block of the reference.
 pub const LEAKY_SLOPE: f64 = 0.2;

@@ -3,7 +3,7 @@ use burn::prelude::*;
 use burn::tensor::activation::relu;
 
 use super::conv_bn_relu_res1d::conv1;
-use crate::ops::{gather_columns, scatter_max_columns, scatter_sum_columns};
+use crate::ops::{gather_columns, pointwise_conv1d, scatter_max_columns, scatter_sum_columns};
 
 /// Attentive aggregation, the reference `GroupPointTransformer(d, d)` (`PointNN.py`): pools
 /// variable-size groups of members (points) into their centres (nodes) with vector attention
@@ -33,7 +33,7 @@ impl ConvReluConv1d {
     /// - `x`: `[B, Cin, N]`
     /// - output: `[B, Cout, N]`
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        self.m2.forward(relu(self.m0.forward(x)))
+        pointwise_conv1d(&self.m2, relu(pointwise_conv1d(&self.m0, x)))
     }
 }
 
@@ -102,11 +102,11 @@ impl GroupPointTransformer {
     ) -> Tensor<3> {
         let [_, d, _] = xyz_features.dims();
         let num_groups = node.dims()[2];
-        let x = self.fc1_0.forward(xyz_features); // [B, d, N]
-        let xx = self.fc1_1.forward(node_features.clone()); // [B, d, G]
-        let q = gather_columns(self.w_qs.forward(xx), idx.clone()); // [B, d, N]
-        let k = self.w_ks.forward(x.clone());
-        let v = self.w_vs.forward(x);
+        let x = pointwise_conv1d(&self.fc1_0, xyz_features); // [B, d, N]
+        let xx = pointwise_conv1d(&self.fc1_1, node_features.clone()); // [B, d, G]
+        let q = gather_columns(pointwise_conv1d(&self.w_qs, xx), idx.clone()); // [B, d, N]
+        let k = pointwise_conv1d(&self.w_ks, x.clone());
+        let v = pointwise_conv1d(&self.w_vs, x);
         let centers = gather_columns(node, idx.clone()); // [B, 3, N]
         let pos_enc = self.fc_delta.forward(xyz - centers); // [B, d, N]
         let attn = self.fc_gamma.forward(q - k + pos_enc.clone()).div_scalar((d as f64).sqrt());
@@ -116,7 +116,7 @@ impl GroupPointTransformer {
         let group_sum = scatter_sum_columns(attn.clone(), idx.clone(), num_groups);
         let attn = attn / gather_columns(group_sum, idx.clone());
         let res = scatter_sum_columns(attn * (v + pos_enc), idx, num_groups); // [B, d, G]
-        self.fc2.forward(res) + node_features
+        pointwise_conv1d(&self.fc2, res) + node_features
     }
 }
 

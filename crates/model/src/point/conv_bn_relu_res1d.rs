@@ -1,10 +1,9 @@
 use burn::nn::conv::{Conv1d, Conv1dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig};
 use burn::prelude::*;
-use burn::tensor::activation::leaky_relu;
 
 use crate::image::LEAKY_SLOPE;
-use crate::ops::batch_norm;
+use crate::ops::{batch_norm, leaky_relu, pointwise_conv1d};
 
 /// Reference `ConvBNReLURes1D(cin, cout)` (`PointNN.py`): main path Conv1d(cin→cin) → BN →
 /// LeakyReLU → Conv1d(cin→cout) → BN; shortcut identity or Conv1d(cin→cout) + BN; output
@@ -77,10 +76,10 @@ impl ConvBnReluRes1d {
     /// - output: `[B, Cout, N]`
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let n = &self.net;
-        let main = leaky_relu(batch_norm(&n.m1, n.m0.forward(x.clone())), LEAKY_SLOPE);
-        let main = batch_norm(&n.m4, n.m3.forward(main));
+        let main = leaky_relu(batch_norm(&n.m1, pointwise_conv1d(&n.m0, x.clone())), LEAKY_SLOPE);
+        let main = batch_norm(&n.m4, pointwise_conv1d(&n.m3, main));
         let short = match &self.shortcut {
-            Some(s) => batch_norm(&s.m1, s.m0.forward(x)),
+            Some(s) => batch_norm(&s.m1, pointwise_conv1d(&s.m0, x)),
             None => x,
         };
         leaky_relu(main + short, LEAKY_SLOPE)

@@ -1,11 +1,10 @@
 use burn::nn::conv::Conv1d;
 use burn::nn::{BatchNorm, BatchNormConfig};
 use burn::prelude::*;
-use burn::tensor::activation::leaky_relu;
 
 use super::conv_bn_relu_res1d::conv1;
 use crate::image::LEAKY_SLOPE;
-use crate::ops::batch_norm;
+use crate::ops::{batch_norm, leaky_relu, pointwise_conv1d};
 
 /// Reference `MiniPointNet(cin, cout)`: three `[Conv1d k=1 → BN1d → LeakyReLU(0.2)]`,
 /// widths cin→cout, cout→cout, cout→cout.
@@ -32,7 +31,7 @@ impl ConvBnAct1d {
     /// - `x`: `[B, Cin, N]`
     /// - output: `[B, Cout, N]`
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        leaky_relu(batch_norm(&self.m1, self.m0.forward(x)), LEAKY_SLOPE)
+        leaky_relu(batch_norm(&self.m1, pointwise_conv1d(&self.m0, x)), LEAKY_SLOPE)
     }
 }
 

@@ -51,6 +51,10 @@ impl Mlp {
     /// - `x`: `[B, L, D]`
     /// - output: `[B, L, D]`
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        // inference on a CPU device: one fused host pass (dropout is the identity there)
+        if crate::backend::is_host_inference(&x.device()) {
+            return crate::ops::mlp_gelu_host(x, &self.fc1, &self.fc2);
+        }
         let x = self.dropout.forward(self.act_fn.forward(self.fc1.forward(x)));
         self.dropout.forward(self.fc2.forward(x))
     }

@@ -37,7 +37,12 @@ struct Args {
     backend: Backend,
 }
 
+// mimalloc with freed pages kept mapped: ~40 % off a training step (see cfi2p_model::alloc)
+#[global_allocator]
+static GLOBAL: cfi2p_model::alloc::MiMalloc = cfi2p_model::alloc::MiMalloc;
+
 fn main() -> anyhow::Result<()> {
+    cfi2p_model::alloc::keep_freed_pages();
     let args = Args::parse();
     let config = ExperimentConfig::from_file(&args.config)?;
     let out = match (&args.out, &args.checkpoint) {

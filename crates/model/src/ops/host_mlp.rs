@@ -1,0 +1,161 @@
+use burn::nn::Linear;
+use burn::prelude::*;
+use nalgebra::{DMatrix, DMatrixView};
+use rayon::prelude::*;
+
+/// Tokens per work item: the `[rows, hidden]` activation (512 KiB at hidden 1024) stays in
+/// L2 between the two GEMMs instead of streaming an 80 MB tensor through memory twice.
+const CHUNK_ROWS: usize = 128;
+
+/// `fc2(GELU(fc1(x)))` fused on the host for inference on a CPU device: chunked over tokens,
+/// AVX-512/FMA GEMMs (`matrixmultiply` through nalgebra) and a vectorisable exact-form GELU.
+///
+/// Burn's GELU on flex is a scalar `erff` per element, and was 40 % of the fine stage's
+/// masked blocks (78 ms of a 150 ms block on 101 × 192 tokens).
+///
+/// # Shapes
+/// - `x`: `[B, L, D]`
+/// - output: `[B, L, D]`
+pub fn mlp_gelu_host(x: Tensor<3>, fc1: &Linear, fc2: &Linear) -> Tensor<3> {
+    let [b, l, d] = x.dims();
+    let device = x.device();
+    let host = |t: Tensor<2>| t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
+    let host1 = |t: Tensor<1>| t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
+    let [d_in, hidden] = fc1.weight.dims();
+    assert_eq!(d_in, d, "mlp_gelu_host: fc1 expects width {d_in}, input has {d}");
+    assert_eq!(fc2.weight.dims(), [hidden, d], "mlp_gelu_host: fc2 must map {hidden} → {d}");
+    // Burn's Linear weight is [in, out] row-major = [out, in] column-major, the left factor
+    // of the column-major product out^T = W^T · x^T.
+    let w1 = host(fc1.weight.val());
+    let w2 = host(fc2.weight.val());
+    let b1 = fc1.bias.as_ref().map_or_else(|| vec![0.0; hidden], |b| host1(b.val()));
+    let b2 = fc2.bias.as_ref().map_or_else(|| vec![0.0; d], |b| host1(b.val()));
+    let xs = host(x.reshape([b * l, d]));
+    let mut out = vec![0f32; b * l * d];
+    let w1 = DMatrixView::from_slice(&w1, hidden, d);
+    let w2 = DMatrixView::from_slice(&w2, d, hidden);
+    out.par_chunks_mut(CHUNK_ROWS * d).zip(xs.par_chunks(CHUNK_ROWS * d)).for_each(|(y, x)| {
+        let rows = x.len() / d;
+        let x = DMatrixView::from_slice(x, d, rows);
+        let mut h = DMatrix::<f32>::zeros(hidden, rows);
+        h.gemm(1.0, &w1, &x, 0.0);
+        for col in h.as_mut_slice().chunks_exact_mut(hidden) {
+            gelu_bias_in_place(col, &b1);
+        }
+        let mut yt = DMatrix::<f32>::zeros(d, rows);
+        yt.gemm(1.0, &w2, &h, 0.0);
+        for (dst, col) in y.chunks_mut(d).zip(yt.column_iter()) {
+            for ((o, v), bias) in dst.iter_mut().zip(col.iter()).zip(&b2) {
+                *o = v + bias;
+            }
+        }
+    });
+    Tensor::<2>::from_data(TensorData::new(out, [b * l, d]), &device).reshape([b, l, d])
+}
+
+/// `v ← GELU(v + bias)` over one token's hidden vector (a plain slice loop, so it vectorises).
+fn gelu_bias_in_place(v: &mut [f32], bias: &[f32]) {
+    for (v, b) in v.iter_mut().zip(bias) {
+        *v = gelu(*v + b);
+    }
+}
+
+/// Exact-form GELU `x/2 · (1 + erf(x/√2))` with erf from Abramowitz–Stegun 7.1.26
+/// (|error| ≤ 1.5e-7) and a branch-free exp, so the loop vectorises.
+#[inline(always)]
+fn gelu(x: f32) -> f32 {
+    0.5 * x * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2))
+}
+
+#[inline(always)]
+fn erf(x: f32) -> f32 {
+    const P: f32 = 0.327_591_1;
+    const A: [f32; 5] = [0.254_829_6, -0.284_496_74, 1.421_413_8, -1.453_152_1, 1.061_405_4];
+    let z = x.abs();
+    let t = 1.0 / (1.0 + P * z);
+    let poly = t * (A[0] + t * (A[1] + t * (A[2] + t * (A[3] + t * A[4]))));
+    let e = 1.0 - poly * exp_non_positive(-z * z);
+    e.copysign(x)
+}
+
+/// `e^x` for x ≤ 0 (clamped below at −87, where it is below f32's normal range): 2^n · p(r)
+/// with a degree-6 polynomial on |r| ≤ ln2/2 (relative error ~2e-7).
+#[inline(always)]
+fn exp_non_positive(x: f32) -> f32 {
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    let x = x.max(-87.0);
+    // round to nearest by the 1.5·2^23 trick: `f32::round` is a libm call without SSE4.1
+    const ROUND: f32 = 12_582_912.0;
+    let n = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
+    let r = x - n * LN2_HI - n * LN2_LO;
+    let p = 1.0
+        + r * (1.0
+            + r * (0.5
+                + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
+    let scale = f32::from_bits((((n as i32) + 127) as u32) << 23);
+    p * scale
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::nn::LinearConfig;
+    use burn::tensor::{Distribution, Tolerance};
+
+    /// Abramowitz–Stegun 7.1.26 is within 1.5e-7 in exact arithmetic; evaluating the
+    /// polynomial and the exp in f32 adds a few ulps of 1.
+    const ERF_TOLERANCE: f64 = 6e-7;
+    /// A degree-6 Taylor polynomial on |r| ≤ ln2/2 plus f32 rounding.
+    const EXP_RELATIVE_TOLERANCE: f64 = 1e-6;
+
+    #[test]
+    fn erf_and_exp_match_f64_references() {
+        let mut worst_erf = 0f64;
+        let mut worst_exp = 0f64;
+        for i in -40000i32..=40000 {
+            let x = i as f32 * 2.5e-4; // [-10, 10]
+            worst_erf = worst_erf.max((f64::from(erf(x)) - reference_erf(f64::from(x))).abs());
+            let y = -(i.abs() as f32) * 2e-3; // [-80, 0]
+            let rel = (f64::from(exp_non_positive(y)) / f64::from(y).exp() - 1.0).abs();
+            worst_exp = worst_exp.max(rel);
+        }
+        assert!(worst_erf < ERF_TOLERANCE, "erf error {worst_erf:e}");
+        assert!(worst_exp < EXP_RELATIVE_TOLERANCE, "exp relative error {worst_exp:e}");
+    }
+
+    /// erf in f64 by its Taylor series (|x| < 3) or 1 − erfc continued fraction, only for tests.
+    fn reference_erf(x: f64) -> f64 {
+        let z = x.abs();
+        let v = if z < 3.0 {
+            let (mut term, mut sum, mut k) = (z, z, 0.0);
+            while term.abs() > 1e-17 * sum.abs() {
+                k += 1.0;
+                term *= -z * z / k;
+                sum += term / (2.0 * k + 1.0);
+            }
+            sum * 2.0 / std::f64::consts::PI.sqrt()
+        } else {
+            let mut f = 0.0;
+            for k in (1..60).rev() {
+                f = f64::from(k) / 2.0 / (z + f);
+            }
+            1.0 - (-z * z).exp() / std::f64::consts::PI.sqrt() / (z + f)
+        };
+        v.copysign(x)
+    }
+
+    #[test]
+    fn equals_burn_mlp() {
+        let device = Device::flex();
+        let [b, l, d, hidden] = [3, 133, 8, 20]; // l * b spans a partial chunk
+        let fc1 = LinearConfig::new(d, hidden).init(&device);
+        let fc2 = LinearConfig::new(hidden, d).init(&device);
+        let x = Tensor::<3>::random([b, l, d], Distribution::Normal(0.0, 2.0), &device);
+        let reference =
+            fc2.forward(burn::tensor::activation::gelu(fc1.forward(x.clone()))).into_data();
+        let ours = mlp_gelu_host(x, &fc1, &fc2);
+        assert_eq!(ours.dims(), [b, l, d]);
+        ours.into_data().assert_approx_eq::<f32>(&reference, Tolerance::absolute(1e-5));
+    }
+}
