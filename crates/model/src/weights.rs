@@ -138,14 +138,16 @@ impl StateDict {
     }
 
     /// Reads a PyTorch `.pth` checkpoint (a bare `state_dict`, or one under `top_level_key`,
-    /// e.g. `"state_dict"`) through Burn's `PytorchStore`. Not exercised by this crate's tests
-    /// (no `.pth` fixture exists here; the authors' `kitti.pth` was not available).
+    /// e.g. `"state_dict"`) through Burn's `PytorchStore`, zip or legacy format. Tested on
+    /// torch-written files in `tests/pth_import.rs` (fixtures made by `make_pth.py`).
     pub fn from_pytorch(
         path: impl AsRef<Path>,
         top_level_key: Option<&str>,
     ) -> Result<Self, WeightError> {
         let path = path.as_ref();
-        let mut store = PytorchStore::from_file(path);
+        // Burn renumbers index gaps by default (`conv_layers.{0,1,3,4}` → `{0,1,2,3}`); the key
+        // map keeps PyTorch's indices (`m3`), so the keys must come through unchanged.
+        let mut store = PytorchStore::from_file(path).map_indices_contiguous(false);
         if let Some(key) = top_level_key {
             store = store.with_top_level_key(key);
         }
