@@ -188,13 +188,16 @@ impl DataConfig {
 mod tests {
     use super::*;
 
+    /// Parses `text` from a file of its own (tests run in parallel), removed afterwards.
     fn parse(text: &str) -> Result<DataConfig, DataError> {
-        let dir = std::env::temp_dir().join(format!("cfi2p-config-{}", std::process::id()));
+        static NEXT: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+        let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let dir = std::env::temp_dir().join(format!("cfi2p-config-{}-{n}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join(format!("c{}.toml", text.len()));
+        let path = dir.join("config.toml");
         std::fs::write(&path, text).unwrap();
         let result = DataConfig::from_file(&path);
-        std::fs::remove_file(&path).unwrap();
+        std::fs::remove_dir_all(&dir).unwrap();
         result
     }
 

@@ -287,6 +287,9 @@ pub struct EvaluationConfig {
     pub max_pairs: Option<usize>,
     /// The PnP solver.
     pub pnp: PnpMethod,
+    /// RANSAC inlier threshold, pixels at 1/4 scale (the reference's `reprojectionError = 1`
+    /// on its 128×40 grid); the local-optimisation gates scale with it.
+    pub ransac_threshold_px: f64,
     /// How many points each candidate keeps (spec §5 step 2).
     pub count_rule: CountRule,
     /// Success and inlier thresholds (τ_t, τ_r, τ_d, τ_m).
@@ -299,6 +302,7 @@ impl Default for EvaluationConfig {
             split: SplitName::Test,
             max_pairs: None,
             pnp: PnpMethod::Default,
+            ransac_threshold_px: RansacParams::default().threshold_px,
             count_rule: CountRule::Code,
             thresholds: MetricThresholds::default(),
         }
@@ -308,7 +312,14 @@ impl Default for EvaluationConfig {
 impl EvaluationConfig {
     /// The RANSAC parameters of the chosen method (the reference call's controls).
     pub fn ransac(&self) -> RansacParams {
-        RansacParams { method: self.pnp, ..RansacParams::default() }
+        let base = RansacParams::default();
+        let scale = self.ransac_threshold_px / base.threshold_px;
+        RansacParams {
+            method: self.pnp,
+            threshold_px: self.ransac_threshold_px,
+            lo_thresholds_px: base.lo_thresholds_px.iter().map(|t| t * scale).collect(),
+            ..base
+        }
     }
 }
 
@@ -416,6 +427,10 @@ impl ExperimentConfig {
         self.patch_grid()?;
         self.supervision.validate().map_err(|e| format!("supervision: {e}"))?;
         self.evaluation.thresholds.validate().map_err(|e| format!("evaluation.thresholds: {e}"))?;
+        self.evaluation
+            .ransac()
+            .validate()
+            .map_err(|e| format!("evaluation.ransac_threshold_px: {e}"))?;
         for (name, stage) in
             [("train.coarse", &self.train.coarse), ("train.fine", &self.train.fine)]
         {
@@ -486,6 +501,21 @@ mod tests {
         assert!(e.contains("differs from the data grid"), "{e}");
         let grid = ExperimentConfig::from_toml(MINIMAL).unwrap().patch_grid().unwrap();
         assert_eq!((grid.width, grid.height, grid.patch_size), (64, 16, 4));
+    }
+
+    #[test]
+    fn ransac_threshold_defaults_to_the_reference_and_scales_the_lo_gates() {
+        let c = ExperimentConfig::from_toml(MINIMAL).unwrap();
+        assert_eq!(c.evaluation.ransac(), RansacParams::default());
+        let text = format!("{MINIMAL}[evaluation]\nransac_threshold_px = 2.0\n");
+        let r = ExperimentConfig::from_toml(&text).unwrap().evaluation.ransac();
+        assert_eq!(r.threshold_px, 2.0);
+        assert_eq!(r.lo_thresholds_px, vec![8.0, 5.0]);
+        for bad in ["0.0", "-1.0", "nan"] {
+            let text = format!("{MINIMAL}[evaluation]\nransac_threshold_px = {bad}\n");
+            let e = ExperimentConfig::from_toml(&text).unwrap_err();
+            assert!(e.contains("ransac_threshold_px"), "{bad}: {e}");
+        }
     }
 
     #[test]
