@@ -1,0 +1,127 @@
+//! The same forward on wgpu agrees with flex: one code path, the device chosen at run time.
+//! On wgpu the CPU-only fast paths (fused host MLP) are off, so this also checks them against
+//! Burn's tensor ops. Behind the `wgpu` cargo feature; on a machine without a GPU it runs on
+//! Mesa's software Vulkan driver (lavapipe), and skips with one line when no adapter exists:
+//!
+//! ```sh
+//! apt-get install -y --no-install-recommends mesa-vulkan-drivers libvulkan1
+//! cargo test --release -p cfi2p-model --features wgpu --test wgpu_consistency
+//! ```
+#![cfg(feature = "wgpu")]
+
+use std::panic::{AssertUnwindSafe, catch_unwind};
+
+use burn::prelude::*;
+use burn::tensor::Distribution;
+use cfi2p_model::coarse::{CoarseI2PConfig, CoarseInput};
+use cfi2p_model::fine::{Candidates, FineI2PConfig, FineInput, SamplingReplay};
+use cfi2p_model::Backend;
+
+/// f32 on two backends with different reduction orders, through 2 attention blocks, the
+/// point hierarchy and 10 Sinkhorn iterations: relative to each tensor's largest value.
+const BACKEND_REL_TOLERANCE: f32 = 1e-4;
+
+fn wgpu_device() -> Option<Device> {
+    let probe = catch_unwind(AssertUnwindSafe(|| {
+        let device = Backend::Wgpu.device().ok()?;
+        // adapter discovery happens on the first operation and panics when there is none
+        let v = Tensor::<1>::from_floats([1.0, 2.0], &device).sum().into_scalar::<f32>();
+        (v == 3.0).then_some(device)
+    }));
+    let device = probe.ok().flatten();
+    if device.is_none() {
+        eprintln!(
+            "skipping: no wgpu adapter (for lavapipe: apt-get install mesa-vulkan-drivers libvulkan1)"
+        );
+    }
+    device
+}
+
+fn max_rel(name: &str, cpu: Tensor<3>, gpu: Tensor<3>) {
+    let a = cpu.into_data().convert::<f32>().try_to_vec::<f32>().unwrap();
+    let b = gpu.into_data().convert::<f32>().try_to_vec::<f32>().unwrap();
+    assert_eq!(a.len(), b.len(), "{name}: sizes");
+    // −1e6-masked OT entries are compared like the rest: both backends fill the same value
+    let scale = a.iter().map(|v| v.abs()).filter(|v| *v < 1e5).fold(0f32, f32::max).max(1e-6);
+    let worst = a
+        .iter()
+        .zip(&b)
+        .filter(|(x, _)| x.abs() < 1e5)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max);
+    eprintln!("{name}: max |flex − wgpu| = {worst:.3e} (largest |value| {scale:.3e})");
+    assert!(worst <= BACKEND_REL_TOLERANCE * scale, "{name}: {worst} > {BACKEND_REL_TOLERANCE} × {scale}");
+}
+
+#[test]
+fn tiny_coarse_and_fine_forward_match_flex() {
+    let Some(gpu) = wgpu_device() else { return };
+    let cpu = Backend::Flex.device().unwrap();
+    let coarse = CoarseI2PConfig::tiny();
+    let config = FineI2PConfig::new()
+        .with_block(coarse.block.clone())
+        .with_coarse(coarse)
+        .with_linear_attention_num(1)
+        .with_la_head_num(2)
+        .with_num_ca_layer_fine(1)
+        .with_sinkhorn_iters(10)
+        .with_pt_sample_num(7)
+        .with_topk_proxy(2);
+    cpu.seed(7);
+    let model_cpu = config.init(&cpu);
+    let model_gpu = model_cpu.clone().to_device(&gpu);
+
+    let (h, w) = (config.coarse.image.image_h, config.coarse.image.image_w);
+    let (ni, np) = (config.coarse.image.num_patches(), config.coarse.point.num_proxy);
+    let [b, n, m] = [2, 60, 20];
+    let pc = Tensor::<3>::random([b, 3, n], Distribution::Default, &cpu);
+    let idx: Vec<i32> = (0..b * n).map(|k| ((k % n) % m) as i32).collect();
+    let input_cpu = FineInput {
+        coarse: CoarseInput {
+            img: Tensor::<4>::random([b, 3, 4 * h, 4 * w], Distribution::Default, &cpu),
+            pc: pc.clone(),
+            node: pc.narrow(2, 0, m),
+            pt2node: Tensor::from_data(TensorData::new(idx, [b, n]), &cpu),
+        },
+        point_xy_float: Tensor::<3>::random([b, 2, n], Distribution::Uniform(0.0, 16.0), &cpu),
+    };
+    let to_gpu = |x: &FineInput| FineInput {
+        coarse: CoarseInput {
+            img: x.coarse.img.clone().to_device(&gpu),
+            pc: x.coarse.pc.clone().to_device(&gpu),
+            node: x.coarse.node.clone().to_device(&gpu),
+            pt2node: x.coarse.pt2node.clone().to_device(&gpu),
+        },
+        point_xy_float: x.point_xy_float.clone().to_device(&gpu),
+    };
+    let input_gpu = to_gpu(&input_cpu);
+
+    let coarse_cpu = model_cpu.coarse_model.forward(input_cpu.coarse.clone());
+    let coarse_gpu = model_gpu.coarse_model.forward(input_gpu.coarse.clone());
+    max_rel("coarse img_proxy", coarse_cpu.img_proxy, coarse_gpu.img_proxy);
+    max_rel("coarse pt_proxy", coarse_cpu.pt_proxy, coarse_gpu.pt_proxy);
+    max_rel("coarse log-OT", coarse_cpu.log_assign, coarse_gpu.log_assign);
+
+    // fixed training-style candidates, so both backends match the same sets
+    let mut gt = vec![0f32; b * ni * np];
+    for (j, v) in gt.iter_mut().enumerate().take(np) {
+        *v = 0.5 + 0.01 * j as f32;
+    }
+    gt[ni * np + 1] = 0.25;
+    let candidates = |device: &Device| {
+        let t = Tensor::<3>::from_data(TensorData::new(gt.clone(), [b, ni, np]), device);
+        Candidates::GroundTruth { scores_gt: t.clone(), num_map: t }
+    };
+    let out_cpu = model_cpu.forward(input_cpu, &candidates(&cpu), &SamplingReplay::default());
+    let replay = SamplingReplay {
+        pt_idx: Some(out_cpu.sampling.pt_idx.clone()),
+        top_patches: Some(out_cpu.sampling.top_patches.clone()),
+        seed: 0,
+    };
+    let out_gpu = model_gpu.forward(input_gpu, &candidates(&gpu), &replay);
+    assert_eq!(out_cpu.sampling.b_idx, out_gpu.sampling.b_idx);
+    max_rel("fine pt_feat_fine", out_cpu.features.pt_feat_fine, out_gpu.features.pt_feat_fine);
+    max_rel("fine pixel tokens", out_cpu.pix_in, out_gpu.pix_in);
+    max_rel("fine point tokens", out_cpu.pts_in, out_gpu.pts_in);
+    max_rel("fine log-OT", out_cpu.fine_log_assign, out_gpu.fine_log_assign);
+}
