@@ -6,7 +6,7 @@
 //! coarse step that was ~40 % of the time (B = 2: 10.8 s with glibc, 14.4 s with mimalloc's
 //! defaults, 9.4 s with purging off). Each binary declares
 //!
-//! ```ignore
+//! ```text
 //! #[global_allocator]
 //! static GLOBAL: cfi2p_model::alloc::MiMalloc = cfi2p_model::alloc::MiMalloc;
 //! ```

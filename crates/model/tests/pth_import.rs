@@ -10,7 +10,6 @@ use std::path::{Path, PathBuf};
 use burn::prelude::*;
 use burn::store::ModuleSnapshot;
 use burn::tensor::DType;
-use cfi2p_model::CoarseI2PConfig;
 use cfi2p_model::StateDict;
 use cfi2p_model::fine::{FineI2P, FineI2PConfig};
 use cfi2p_model::weights::{load_state_dict, num_parameters};
@@ -30,25 +29,10 @@ fn reference() -> StateDict {
     StateDict::from_safetensors(fixture("tiny_reference.safetensors")).unwrap()
 }
 
-/// The train crate's `tiny_model()` (`[model] preset = "tiny"`), which this crate cannot
-/// depend on; a size that differs from the fixture fails the strict load with the key.
+/// The train crate's `preset = "tiny"`; a size that differs from the fixture fails the
+/// strict load with the key.
 fn tiny_config() -> FineI2PConfig {
-    let base = CoarseI2PConfig::tiny();
-    let image = base.image.clone().with_image_h(16).with_image_w(64);
-    let point = base.point.clone().with_num_proxy(16);
-    let coarse = base.with_image(image).with_point(point).with_sinkhorn_iters(20);
-    FineI2PConfig::new()
-        .with_block(coarse.block.clone())
-        .with_coarse(coarse)
-        .with_node_fuse_res_num(1)
-        .with_img_fuse_res_num(1)
-        .with_linear_attention_num(1)
-        .with_la_head_num(2)
-        .with_pixel_pos_embed_convs_res_num(1)
-        .with_pt_head_res_num(1)
-        .with_num_ca_layer_fine(1)
-        .with_sinkhorn_iters(20)
-        .with_pt_sample_num(16)
+    FineI2PConfig::tiny()
 }
 
 /// Same keys, and per key the same dtype, shape and bytes (bit-identical values).

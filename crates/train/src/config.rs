@@ -22,7 +22,6 @@ use cfi2p_data::config::DataConfig;
 use cfi2p_data::kitti::Split;
 use cfi2p_geometry::metrics::MetricThresholds;
 use cfi2p_geometry::pnp::{PnpMethod, RansacParams};
-use cfi2p_model::CoarseI2PConfig;
 use cfi2p_model::fine::{CountRule, FineI2PConfig};
 use cfi2p_supervision::{PatchGrid, SupervisionConfig};
 use serde::{Deserialize, Serialize};
@@ -98,25 +97,10 @@ impl ModelPreset {
     }
 }
 
-/// The tiny preset: [`CoarseI2PConfig::tiny`] widened to the 64×16 grid of `tiny_processing()`
-/// (4×4 patches → 64 pixel proxies, 16 point proxies), with a one-round fine stage.
+/// The tiny preset: [`FineI2PConfig::tiny`] (a 64×16 grid at 1/4 scale, for
+/// `tiny_processing()`).
 pub fn tiny_model() -> FineI2PConfig {
-    let base = CoarseI2PConfig::tiny();
-    let image = base.image.clone().with_image_h(16).with_image_w(64);
-    let point = base.point.clone().with_num_proxy(16);
-    let coarse = base.with_image(image).with_point(point).with_sinkhorn_iters(20);
-    FineI2PConfig::new()
-        .with_block(coarse.block.clone())
-        .with_coarse(coarse)
-        .with_node_fuse_res_num(1)
-        .with_img_fuse_res_num(1)
-        .with_linear_attention_num(1)
-        .with_la_head_num(2)
-        .with_pixel_pos_embed_convs_res_num(1)
-        .with_pt_head_res_num(1)
-        .with_num_ca_layer_fine(1)
-        .with_sinkhorn_iters(20)
-        .with_pt_sample_num(16)
+    FineI2PConfig::tiny()
 }
 
 impl ModelSection {

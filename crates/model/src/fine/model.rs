@@ -238,6 +238,28 @@ pub struct FineOutput {
 }
 
 impl FineI2PConfig {
+    /// A small network for CPU demos and tests (the train crate's `preset = "tiny"`):
+    /// [`CoarseI2PConfig::tiny`] widened to a 64×16 grid at 1/4 scale (4×4 patches → 64 pixel
+    /// proxies, 16 point proxies), with a one-round fine stage.
+    pub fn tiny() -> Self {
+        let base = CoarseI2PConfig::tiny();
+        let image = base.image.clone().with_image_h(16).with_image_w(64);
+        let point = base.point.clone().with_num_proxy(16);
+        let coarse = base.with_image(image).with_point(point).with_sinkhorn_iters(20);
+        Self::new()
+            .with_block(coarse.block.clone())
+            .with_coarse(coarse)
+            .with_node_fuse_res_num(1)
+            .with_img_fuse_res_num(1)
+            .with_linear_attention_num(1)
+            .with_la_head_num(2)
+            .with_pixel_pos_embed_convs_res_num(1)
+            .with_pt_head_res_num(1)
+            .with_num_ca_layer_fine(1)
+            .with_sinkhorn_iters(20)
+            .with_pt_sample_num(16)
+    }
+
     /// The same sizes with every dropout probability (coarse model included) set to 0.
     pub fn without_dropout(self) -> Self {
         let coarse = self.coarse.clone().without_dropout();
