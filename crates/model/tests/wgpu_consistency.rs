@@ -13,9 +13,9 @@ use std::panic::{AssertUnwindSafe, catch_unwind};
 
 use burn::prelude::*;
 use burn::tensor::Distribution;
+use cfi2p_model::Backend;
 use cfi2p_model::coarse::{CoarseI2PConfig, CoarseInput};
 use cfi2p_model::fine::{Candidates, FineI2PConfig, FineInput, SamplingReplay};
-use cfi2p_model::Backend;
 
 /// f32 on two backends with different reduction orders, through 2 attention blocks, the
 /// point hierarchy and 10 Sinkhorn iterations: relative to each tensor's largest value.
@@ -50,7 +50,10 @@ fn max_rel(name: &str, cpu: Tensor<3>, gpu: Tensor<3>) {
         .map(|(x, y)| (x - y).abs())
         .fold(0f32, f32::max);
     eprintln!("{name}: max |flex − wgpu| = {worst:.3e} (largest |value| {scale:.3e})");
-    assert!(worst <= BACKEND_REL_TOLERANCE * scale, "{name}: {worst} > {BACKEND_REL_TOLERANCE} × {scale}");
+    assert!(
+        worst <= BACKEND_REL_TOLERANCE * scale,
+        "{name}: {worst} > {BACKEND_REL_TOLERANCE} × {scale}"
+    );
 }
 
 #[test]
