@@ -30,8 +30,7 @@ use cfi2p_model::weights::{load_state_dict, num_parameters};
 use cfi2p_model::{Backend, StateDict};
 
 // the binaries' allocator (see `cfi2p_model::alloc`): the numbers are theirs
-#[global_allocator]
-static GLOBAL: cfi2p_model::alloc::MiMalloc = cfi2p_model::alloc::MiMalloc;
+cfi2p_model::global_allocator!();
 
 fn peak_rss_mib() -> f64 {
     std::fs::read_to_string("/proc/self/status")
@@ -261,7 +260,7 @@ fn train_breakdown(config: &FineI2PConfig, input: &FineInput, device: &Device, b
     });
     let img_proxy = full.img_proxy.detach().require_grad();
     let pt_proxy = full.pt_proxy.detach().require_grad();
-    time("6 rounds (timed as 6 more rounds) + OT", &|| {
+    time("6 rounds + OT (from the proxies of a full forward)", &|| {
         let (mut ip, mut pp) = (img_proxy.clone(), pt_proxy.clone());
         for r in 0..coarse.p2i_ca_layers.len() {
             ip = coarse.p2i_ca_layers[r].forward(ip, pp.clone());

@@ -4,17 +4,20 @@
 //! B = 8). glibc unmaps every block over 32 MiB on free, and mimalloc by default returns
 //! pages to the OS after 1 s, so the next step page-faults and zeroes them again: on the
 //! coarse step that was ~40 % of the time (B = 2: 10.8 s with glibc, 14.4 s with mimalloc's
-//! defaults, 9.4 s with purging off). Each binary declares
-//!
-//! ```text
-//! #[global_allocator]
-//! static GLOBAL: cfi2p_model::alloc::MiMalloc = cfi2p_model::alloc::MiMalloc;
-//! ```
-//!
-//! and calls [`keep_freed_pages`] first thing in `main`. Resident memory then stays at the
+//! defaults, 9.4 s with purging off). Each binary writes `cfi2p_model::global_allocator!();`
+//! at its top level and calls [`keep_freed_pages`] first thing in `main`. Resident memory then stays at the
 //! run's peak, which a training or evaluation process reaches on its first step anyway.
 
 pub use mimalloc::MiMalloc;
+
+/// Declares mimalloc as the binary's global allocator (a binary must declare it itself).
+#[macro_export]
+macro_rules! global_allocator {
+    () => {
+        #[global_allocator]
+        static GLOBAL: $crate::alloc::MiMalloc = $crate::alloc::MiMalloc;
+    };
+}
 
 /// `mi_option_purge_delay` in the vendored mimalloc v3 `mimalloc.h` (libmimalloc-sys 0.1.49,
 /// pinned in the workspace), which the Rust bindings do not name.

@@ -8,8 +8,8 @@ use std::str::FromStr;
 use burn::prelude::Device;
 use serde::{Deserialize, Serialize};
 
-/// Whether `device` is a CPU device without autodiff, where the host fast paths (fused MLP,
-/// f64 Sinkhorn) replace tensor ops: no gradient is needed and the data is already in RAM.
+/// Whether `device` is a CPU device without autodiff, where the fused host MLP replaces tensor
+/// ops: no gradient is needed and the data is already in RAM.
 pub fn is_host_inference(device: &Device) -> bool {
     use burn_dispatch::DispatchDevice;
     match device.as_dispatch() {

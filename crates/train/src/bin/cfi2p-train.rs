@@ -34,9 +34,8 @@ struct Args {
     backend: Backend,
 }
 
-// mimalloc with freed pages kept mapped: ~40 % off a training step (see cfi2p_model::alloc)
-#[global_allocator]
-static GLOBAL: cfi2p_model::alloc::MiMalloc = cfi2p_model::alloc::MiMalloc;
+// mimalloc with freed pages kept mapped (see cfi2p_model::alloc)
+cfi2p_model::global_allocator!();
 
 fn main() -> anyhow::Result<()> {
     cfi2p_model::alloc::keep_freed_pages();
