@@ -2,7 +2,7 @@ use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
 use burn::prelude::*;
 
-use crate::ops::{batch_norm, leaky_relu};
+use crate::ops::{batch_norm, conv2d, leaky_relu};
 
 /// LeakyReLU slope used by every residual block of the reference.
 pub const LEAKY_SLOPE: f64 = 0.2;
@@ -96,10 +96,10 @@ impl ResidualBlock2d {
     /// - output: `[B, Cout, H / stride, W / stride]` (rounded up)
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let c = &self.conv_layers;
-        let main = leaky_relu(batch_norm(&c.m1, c.m0.forward(x.clone())), LEAKY_SLOPE);
-        let main = batch_norm(&c.m4, c.m3.forward(main));
+        let main = leaky_relu(batch_norm(&c.m1, conv2d(&c.m0, x.clone())), LEAKY_SLOPE);
+        let main = batch_norm(&c.m4, conv2d(&c.m3, main));
         let short = match &self.shortcut {
-            Some(s) => batch_norm(&s.m1, s.m0.forward(x)),
+            Some(s) => batch_norm(&s.m1, conv2d(&s.m0, x)),
             None => x,
         };
         leaky_relu(main + short, LEAKY_SLOPE)

@@ -80,6 +80,47 @@ fn scatter_columns(
         .swap_dims(1, 2) // [B, C, G]
 }
 
+/// Softmax over each group's members (per channel), then the softmax-weighted sum of `values`
+/// per group: the vector attention of the attentive aggregation. Empty groups give 0.
+///
+/// On flex this is one fused host op ([`super::flex_autodiff::group_softmax_sum`]); elsewhere
+/// the tensor-op composition [`group_softmax_sum_composed`].
+///
+/// # Shapes
+/// - `attn`, `values`: `[B, C, N]`
+/// - `idx`: `[B, N]`, entries in `0..num_groups`
+/// - output: `[B, C, num_groups]`
+pub fn group_softmax_sum(
+    attn: Tensor<3>,
+    values: Tensor<3>,
+    idx: Tensor<2, Int>,
+    num_groups: usize,
+) -> Tensor<3> {
+    #[cfg(feature = "flex")]
+    if let Some(res) = super::flex_autodiff::group_softmax_sum(&attn, &values, &idx, num_groups) {
+        return res;
+    }
+    group_softmax_sum_composed(attn, values, idx, num_groups)
+}
+
+/// [`group_softmax_sum`] out of gathers and scatters (any backend). The shift by the group max
+/// is detached: softmax is shift invariant.
+///
+/// # Shapes
+/// As [`group_softmax_sum`].
+pub fn group_softmax_sum_composed(
+    attn: Tensor<3>,
+    values: Tensor<3>,
+    idx: Tensor<2, Int>,
+    num_groups: usize,
+) -> Tensor<3> {
+    let group_max = scatter_max_columns(attn.clone().detach(), idx.clone(), num_groups);
+    let attn = (attn - gather_columns(group_max, idx.clone())).exp();
+    let group_sum = scatter_sum_columns(attn.clone(), idx.clone(), num_groups);
+    let attn = attn / gather_columns(group_sum, idx.clone());
+    scatter_sum_columns(attn * values, idx, num_groups)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -81,7 +81,7 @@ fn erf(x: f32) -> f32 {
 /// `e^x` for x ≤ 0 (clamped below at −87, where it is below f32's normal range): 2^n · p(r)
 /// with a degree-6 polynomial on |r| ≤ ln2/2 (relative error ~2e-7).
 #[inline(always)]
-fn exp_non_positive(x: f32) -> f32 {
+pub(crate) fn exp_non_positive(x: f32) -> f32 {
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
     let x = x.max(-87.0);

@@ -1,6 +1,9 @@
 //! Small pure tensor functions shared by the modules (one per file).
 
 mod batch_norm;
+mod conv2d;
+#[cfg(feature = "flex")]
+pub mod flex_autodiff;
 mod grouping;
 mod host_mlp;
 mod knn;
@@ -9,8 +12,10 @@ mod logsumexp;
 mod pointwise;
 
 pub use batch_norm::batch_norm;
+pub use conv2d::conv2d;
 pub use grouping::{
-    flat_batch_index, gather_columns, gather_rows, scatter_max_columns, scatter_sum_columns,
+    flat_batch_index, gather_columns, gather_rows, group_softmax_sum, group_softmax_sum_composed,
+    scatter_max_columns, scatter_sum_columns,
 };
 pub use host_mlp::mlp_gelu_host;
 pub use knn::{knn_indices, nearest_indices, square_distance};

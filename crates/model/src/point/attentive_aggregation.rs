@@ -3,7 +3,7 @@ use burn::prelude::*;
 use burn::tensor::activation::relu;
 
 use super::conv_bn_relu_res1d::conv1;
-use crate::ops::{gather_columns, pointwise_conv1d, scatter_max_columns, scatter_sum_columns};
+use crate::ops::{gather_columns, group_softmax_sum, pointwise_conv1d};
 
 /// Attentive aggregation, the reference `GroupPointTransformer(d, d)` (`PointNN.py`): pools
 /// variable-size groups of members (points) into their centres (nodes) with vector attention
@@ -110,12 +110,8 @@ impl GroupPointTransformer {
         let centers = gather_columns(node, idx.clone()); // [B, 3, N]
         let pos_enc = self.fc_delta.forward(xyz - centers); // [B, d, N]
         let attn = self.fc_gamma.forward(q - k + pos_enc.clone()).div_scalar((d as f64).sqrt());
-        // scattered softmax; the shift is detached (softmax is shift invariant)
-        let group_max = scatter_max_columns(attn.clone().detach(), idx.clone(), num_groups);
-        let attn = (attn - gather_columns(group_max, idx.clone())).exp();
-        let group_sum = scatter_sum_columns(attn.clone(), idx.clone(), num_groups);
-        let attn = attn / gather_columns(group_sum, idx.clone());
-        let res = scatter_sum_columns(attn * (v + pos_enc), idx, num_groups); // [B, d, G]
+        // per-group, per-channel softmax and weighted sum
+        let res = group_softmax_sum(attn, v + pos_enc, idx, num_groups); // [B, d, G]
         pointwise_conv1d(&self.fc2, res) + node_features
     }
 }

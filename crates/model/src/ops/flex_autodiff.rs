@@ -1,0 +1,682 @@
+//! Hand-written backward passes for flex under autodiff, where Burn's generic ones are slow.
+//!
+//! Burn differentiates a convolution's weight through a convolution whose "kernel" is the whole
+//! output map (225 of the 300 ms of one 64-channel 160 × 512 conv forward + backward on flex),
+//! and batch norm through swapped-and-reshaped copies and ~15 full-size passes. The ops here
+//! keep Burn's forward kernels and replace only those backward passes:
+//! - [`conv2d`]: weight gradient as im2col (a strided view) times a GEMM, per sample;
+//! - [`batch_norm_train`]: statistics, normalisation and the three gradients as host loops
+//!   (two passes forward, two backward).
+//!
+//! They apply only to tensors on a flex autodiff device without gradient checkpointing
+//! ([`is_flex_autodiff`]); callers keep Burn's path for every other device.
+
+use burn::prelude::*;
+use burn::tensor::module::BatchNormTrainOutput;
+use burn::tensor::ops::{ConvOptions, PadMode};
+use burn_backend::ops::ModuleOps;
+use burn_backend::tensor::FloatTensor;
+use burn_dispatch::backends::autodiff::NodeId;
+use burn_dispatch::backends::autodiff::checkpoint::base::Checkpointer;
+use burn_dispatch::backends::autodiff::checkpoint::strategy::NoCheckpointing;
+use burn_dispatch::backends::autodiff::grads::Gradients;
+use burn_dispatch::backends::autodiff::ops::{Backward, Ops, OpsKind};
+use burn_dispatch::backends::flex::FlexTensor;
+use burn_dispatch::backends::{Autodiff, Flex};
+use burn_dispatch::{DispatchDevice, GradientCheckpointingStrategy};
+use rayon::prelude::*;
+use std::sync::Arc;
+
+type FlexAd = Autodiff<Flex>;
+type AdTensor = FloatTensor<FlexAd>;
+
+/// Whether `device` is flex with autodiff and no gradient checkpointing (the only autodiff
+/// backend the ops here are written for).
+pub fn is_flex_autodiff(device: &Device) -> bool {
+    match device.as_dispatch() {
+        DispatchDevice::Autodiff(ad) => {
+            ad.gradient_checkpointing_strategy() == GradientCheckpointingStrategy::Disabled
+                && matches!(**ad, DispatchDevice::Flex(_))
+        }
+        _ => false,
+    }
+}
+
+fn into_ad<const D: usize>(t: Tensor<D>) -> AdTensor {
+    t.try_into_primitive::<FlexAd>().expect("flex autodiff tensor (checked by is_flex_autodiff)")
+}
+
+fn from_ad<const D: usize>(t: AdTensor) -> Tensor<D> {
+    Tensor::from_primitive::<FlexAd>(t)
+}
+
+/// An inner (non-autodiff) flex tensor as a `Tensor`, for tensor-API math inside a backward.
+fn inner<const D: usize>(t: FlexTensor) -> Tensor<D> {
+    Tensor::from_primitive::<Flex>(t)
+}
+
+fn flex<const D: usize>(t: Tensor<D>) -> FlexTensor {
+    t.try_into_primitive::<Flex>().expect("inner flex tensor")
+}
+
+/// Contiguous f32 copy-free view where possible.
+fn contiguous(t: &FlexTensor) -> FlexTensor {
+    if t.as_slice::<f32>().is_some() { t.clone() } else { t.to_contiguous() }
+}
+
+fn host_f32(t: &FlexTensor) -> &[f32] {
+    t.as_slice::<f32>().expect("contiguous f32 flex tensor")
+}
+
+fn flex_from_vec(values: Vec<f32>, shape: Vec<usize>) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(values, shape))
+}
+
+// ---------------------------------------------------------------------------------------------
+// conv2d
+
+#[derive(Debug)]
+struct Conv2dBackward;
+
+impl Backward<Flex, 3> for Conv2dBackward {
+    type State = (NodeId, NodeId, ConvOptions<2>);
+
+    fn backward(
+        self,
+        ops: Ops<Self::State, 3>,
+        grads: &mut Gradients,
+        checkpointer: &mut Checkpointer,
+    ) {
+        let [node_x, node_weight, node_bias] = ops.parents;
+        let grad = grads.consume::<Flex>(&ops.node);
+        let (x_state, weight_state, options) = ops.state;
+        let x = checkpointer.retrieve_node_output::<FlexTensor>(x_state);
+        let weight = checkpointer.retrieve_node_output::<FlexTensor>(weight_state);
+        let grad_t = inner::<4>(grad);
+        if let Some(node) = node_x {
+            let gx = Flex::conv2d_x_backward(
+                x.clone(),
+                weight.clone(),
+                flex(grad_t.clone()),
+                options.clone(),
+            );
+            grads.register::<Flex>(node.id, gx);
+        }
+        if let Some(node) = node_weight {
+            let gw =
+                conv2d_weight_grad(inner(x), grad_t.clone(), inner::<4>(weight).dims(), &options);
+            grads.register::<Flex>(node.id, flex(gw));
+        }
+        if let Some(node) = node_bias {
+            let [_, cout, _, _] = grad_t.dims();
+            let gb = grad_t.swap_dims(0, 1).reshape([cout as i32, -1]).sum_dim(1).reshape([cout]);
+            grads.register::<Flex>(node.id, flex(gb));
+        }
+    }
+}
+
+/// The weight gradient `Σ_b grad[b] · im2col(x[b])ᵀ`, one sample at a time so the im2col
+/// matrix (9·Cin × H·W, 189 MB for 64 channels at 160 × 512) exists once.
+fn conv2d_weight_grad(
+    x: Tensor<4>,
+    grad: Tensor<4>,
+    weight_dims: [usize; 4],
+    options: &ConvOptions<2>,
+) -> Tensor<4> {
+    let [cout, cin, kh, kw] = weight_dims;
+    let [b, _, ho, wo] = grad.dims();
+    let [(pt, pb), (pl, pr)] = options.padding;
+    let [sh, sw] = options.stride;
+    let x = x.pad((pl, pr, pt, pb), PadMode::Constant(0.0));
+    let mut acc: Option<Tensor<2>> = None;
+    for bi in 0..b {
+        // [1, Cin, Ho, Wo, kh, kw] view → rows ordered (cin, ky, kx) like the weight
+        let windows: Tensor<6> =
+            x.clone().narrow(0, bi, 1).unfold::<5, usize>(2, kh, sh).unfold::<6, usize>(3, kw, sw);
+        let cols = windows
+            .narrow(2, 0, ho)
+            .narrow(3, 0, wo)
+            .permute([0, 1, 4, 5, 2, 3])
+            .reshape([cin * kh * kw, ho * wo]);
+        let g = grad.clone().narrow(0, bi, 1).reshape([cout, ho * wo]);
+        let part = g.matmul(cols.transpose());
+        acc = Some(match acc {
+            Some(a) => a + part,
+            None => part,
+        });
+    }
+    acc.expect("batch of at least one").reshape([cout, cin, kh, kw])
+}
+
+/// Whether [`conv2d`] takes the custom path for these options: ungrouped, undilated,
+/// stride 1 (at stride 2 the strided im2col copy costs what the GEMM saves).
+fn conv2d_supported(weight_dims: [usize; 4], options: &ConvOptions<2>) -> bool {
+    let [_, _, kh, kw] = weight_dims;
+    options.groups == 1 && options.dilation == [1, 1] && options.stride == [1, 1] && kh * kw > 1
+}
+
+/// `conv2d(x, weight, bias)` with the GEMM weight gradient on flex autodiff (see the module
+/// doc); `None` when the tensors are elsewhere or the options are not supported, so the caller
+/// runs Burn's op.
+///
+/// # Shapes
+/// - `x`: `[B, Cin, H, W]`, `weight`: `[Cout, Cin, kh, kw]`, `bias`: `[Cout]`
+/// - output: `[B, Cout, Ho, Wo]`
+pub fn conv2d(
+    x: &Tensor<4>,
+    weight: &Tensor<4>,
+    bias: &Tensor<1>,
+    options: &ConvOptions<2>,
+) -> Option<Tensor<4>> {
+    if !is_flex_autodiff(&x.device()) || !conv2d_supported(weight.dims(), options) {
+        return None;
+    }
+    let (x, weight, bias) = (into_ad(x.clone()), into_ad(weight.clone()), into_ad(bias.clone()));
+    let forward = |x: &AdTensor, w: &AdTensor, b: &AdTensor| {
+        flex(burn::tensor::module::conv2d(
+            inner::<4>(x.primitive().clone()),
+            inner(w.primitive().clone()),
+            Some(inner(b.primitive().clone())),
+            options.clone(),
+        ))
+    };
+    let out = match Conv2dBackward
+        .prepare::<NoCheckpointing>([x.node(), weight.node(), bias.node()])
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(mut prep) => {
+            let state = (prep.checkpoint(&x), prep.checkpoint(&weight), options.clone());
+            let y = forward(&x, &weight, &bias);
+            prep.finish(state, y)
+        }
+        OpsKind::UnTracked(prep) => prep.finish(forward(&x, &weight, &bias)),
+    };
+    Some(from_ad(out))
+}
+
+// ---------------------------------------------------------------------------------------------
+// batch norm (training mode)
+
+#[derive(Debug)]
+struct BatchNormBackward;
+
+/// Per-channel `(Σ a·b, Σ a)` style reductions over `[B, C, S]` data, channel-parallel.
+fn per_channel<F>(dims: [usize; 3], f: F) -> Vec<(f64, f64)>
+where
+    F: Fn(usize, usize) -> (f64, f64) + Sync,
+{
+    let [b, c, _] = dims;
+    (0..c)
+        .into_par_iter()
+        .map(|ch| {
+            (0..b).fold((0.0, 0.0), |acc, bi| {
+                let (u, v) = f(bi, ch);
+                (acc.0 + u, acc.1 + v)
+            })
+        })
+        .collect()
+}
+
+/// `Σ_{i<n} f(i)` with 16 independent f32 lanes (so it vectorises, and each lane sums n/16
+/// terms), the lanes added in f64.
+#[inline(always)]
+fn lane_sum(n: usize, f: impl Fn(usize) -> f32) -> f64 {
+    const LANES: usize = 16;
+    let mut acc = [0f32; LANES];
+    let full = n / LANES * LANES;
+    for base in (0..full).step_by(LANES) {
+        for (l, a) in acc.iter_mut().enumerate() {
+            *a += f(base + l);
+        }
+    }
+    let tail: f64 = (full..n).map(|i| f64::from(f(i))).sum();
+    acc.iter().map(|&a| f64::from(a)).sum::<f64>() + tail
+}
+
+/// `out[b, c, s] = f(c, x[b, c, s])` (and a second input), parallel over `(b, c)` rows.
+fn map_rows(dims: [usize; 3], f: impl Fn(usize, usize, &mut [f32]) + Sync) -> Vec<f32> {
+    let [b, c, s] = dims;
+    let mut out = vec![0f32; b * c * s];
+    out.par_chunks_mut(s.max(1)).enumerate().for_each(|(row, dst)| f(row % c, row, dst));
+    out
+}
+
+impl Backward<Flex, 3> for BatchNormBackward {
+    /// x, γ, the per-channel mean and 1/√(σ² + ε), the `[B, C, S]` view of the shape.
+    type State = (NodeId, NodeId, Vec<f32>, Vec<f32>, [usize; 3]);
+
+    fn backward(
+        self,
+        ops: Ops<Self::State, 3>,
+        grads: &mut Gradients,
+        checkpointer: &mut Checkpointer,
+    ) {
+        let [node_x, node_gamma, node_beta] = ops.parents;
+        let grad = grads.consume::<Flex>(&ops.node);
+        let shape = grad.layout().shape().clone();
+        let (x_state, gamma_state, mean, inv_std, dims) = ops.state;
+        let [b, c, s] = dims;
+        let x = contiguous(&checkpointer.retrieve_node_output::<FlexTensor>(x_state));
+        let gamma = contiguous(&checkpointer.retrieve_node_output::<FlexTensor>(gamma_state));
+        let grad = contiguous(&grad);
+        let (xs, gs, gamma) = (host_f32(&x), host_f32(&grad), host_f32(&gamma));
+        let row = |bi: usize, ch: usize| (bi * c + ch) * s..(bi * c + ch + 1) * s;
+        // Σ g and Σ g·x̂ per channel (x̂ recomputed from x: no normalised copy is kept)
+        let sums = per_channel(dims, |bi, ch| {
+            let (m, r) = (mean[ch], inv_std[ch]);
+            let (gs, xs) = (&gs[row(bi, ch)], &xs[row(bi, ch)]);
+            let sgx = lane_sum(gs.len(), |i| gs[i] * (xs[i] - m) * r);
+            (sgx, lane_sum(gs.len(), |i| gs[i]))
+        });
+        let n = (b * s) as f64;
+        if let Some(node) = node_x {
+            let dx = map_rows(dims, |ch, r, dst| {
+                let (m, rs) = (mean[ch], inv_std[ch]);
+                let mean_g = (sums[ch].1 / n) as f32;
+                let mean_gx = (sums[ch].0 / n) as f32;
+                let scale = gamma[ch] * rs;
+                let span = r * s..(r + 1) * s;
+                for ((d, g), x) in dst.iter_mut().zip(&gs[span.clone()]).zip(&xs[span]) {
+                    *d = scale * (g - mean_g - (x - m) * rs * mean_gx);
+                }
+            });
+            grads.register::<Flex>(node.id, flex_from_vec(dx, shape.to_vec()));
+        }
+        if let Some(node) = node_gamma {
+            let gg = sums.iter().map(|v| v.0 as f32).collect();
+            grads.register::<Flex>(node.id, flex_from_vec(gg, vec![c]));
+        }
+        if let Some(node) = node_beta {
+            let gb = sums.iter().map(|v| v.1 as f32).collect();
+            grads.register::<Flex>(node.id, flex_from_vec(gb, vec![c]));
+        }
+    }
+}
+
+/// Training-mode batch norm over dim 1 (statistics over every other dim) with host-loop
+/// forward and backward on flex autodiff; `None` elsewhere, so the caller runs Burn's
+/// `batch_norm_train`. Statistics accumulate in f64 per (sample, channel) row.
+///
+/// # Shapes
+/// - `x`: `[B, C, ...]`, `gamma`, `beta`: `[C]`
+/// - output: like `x` (tracked); mean and biased variance `[C]` (untracked)
+pub fn batch_norm_train<const D: usize>(
+    x: &Tensor<D>,
+    gamma: &Tensor<1>,
+    beta: &Tensor<1>,
+    epsilon: f64,
+) -> Option<BatchNormTrainOutput<D>> {
+    if !is_flex_autodiff(&x.device()) || D < 2 {
+        return None;
+    }
+    let shape = x.dims();
+    let (b, c) = (shape[0], shape[1]);
+    let s = shape[2..].iter().product::<usize>();
+    let dims = [b, c, s];
+    let device = x.device();
+    let (x, gamma, beta) = (into_ad(x.clone()), into_ad(gamma.clone()), into_ad(beta.clone()));
+    let xc = contiguous(x.primitive());
+    let xs = host_f32(&xc);
+    let row = |bi: usize, ch: usize| (bi * c + ch) * s..(bi * c + ch + 1) * s;
+    // two-pass statistics: the mean, then the centred sum of squares
+    let sums = per_channel(dims, |bi, ch| {
+        let xs = &xs[row(bi, ch)];
+        (lane_sum(xs.len(), |i| xs[i]), 0.0)
+    });
+    let n = (b * s) as f64;
+    let mean: Vec<f64> = sums.iter().map(|v| v.0 / n).collect();
+    let sq = per_channel(dims, |bi, ch| {
+        let (m, xs) = (mean[ch] as f32, &xs[row(bi, ch)]);
+        (lane_sum(xs.len(), |i| (xs[i] - m) * (xs[i] - m)), 0.0)
+    });
+    let variance: Vec<f64> = sq.iter().map(|v| v.0 / n).collect();
+    let mean_f: Vec<f32> = mean.iter().map(|&m| m as f32).collect();
+    let inv_std: Vec<f32> = variance.iter().map(|&v| (1.0 / (v + epsilon).sqrt()) as f32).collect();
+    let gc = contiguous(gamma.primitive());
+    let bc = contiguous(beta.primitive());
+    let (gs, bs) = (host_f32(&gc), host_f32(&bc));
+    let out = map_rows(dims, |ch, r, dst| {
+        let scale = gs[ch] * inv_std[ch];
+        let shift = bs[ch] - mean_f[ch] * scale;
+        for (d, &v) in dst.iter_mut().zip(&xs[r * s..(r + 1) * s]) {
+            *d = v * scale + shift;
+        }
+    });
+    let out = flex_from_vec(out, shape.to_vec());
+    let stats = |v: &[f64]| {
+        Tensor::<1>::from_data(TensorData::new(v.iter().map(|&u| u as f32).collect(), [c]), &device)
+    };
+    let (mean_t, var_t) = (stats(&mean), stats(&variance));
+    let output = match BatchNormBackward
+        .prepare::<NoCheckpointing>([x.node(), gamma.node(), beta.node()])
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(mut prep) => {
+            let state = (prep.checkpoint(&x), prep.checkpoint(&gamma), mean_f, inv_std, dims);
+            prep.finish(state, out)
+        }
+        OpsKind::UnTracked(prep) => prep.finish(out),
+    };
+    Some(BatchNormTrainOutput { output: from_ad(output), mean: mean_t, variance: var_t })
+}
+
+// ---------------------------------------------------------------------------------------------
+// softmax over variable-size groups, then the weighted sum per group
+
+/// Host result of [`group_softmax_sum`]'s forward, per `(b, c)` row of `g` groups: the sums,
+/// and the per-group max and 1/Σexp needed to recompute the weights in the backward.
+struct GroupSoftmaxRows {
+    res: Vec<f32>,
+    max: Vec<f32>,
+    inv_sum: Vec<f32>,
+}
+
+fn group_softmax_forward(
+    a: &[f32],
+    u: &[f32],
+    idx: &[usize],
+    [b, c, n]: [usize; 3],
+    g: usize,
+) -> GroupSoftmaxRows {
+    let rows = b * c;
+    let (mut res, mut max, mut inv_sum) =
+        (vec![0f32; rows * g], vec![0f32; rows * g], vec![0f32; rows * g]);
+    res.par_chunks_mut(g.max(1))
+        .zip(max.par_chunks_mut(g.max(1)))
+        .zip(inv_sum.par_chunks_mut(g.max(1)))
+        .enumerate()
+        .for_each(|(row, ((res, max), inv_sum))| {
+            let (a, u) = (&a[row * n..(row + 1) * n], &u[row * n..(row + 1) * n]);
+            let idx = &idx[(row / c) * n..(row / c + 1) * n];
+            max.fill(f32::NEG_INFINITY);
+            for (&gi, &v) in idx.iter().zip(a) {
+                max[gi] = max[gi].max(v);
+            }
+            // shifted logits, then a vectorised exp (every shifted value is ≤ 0)
+            let mut e: Vec<f32> = idx.iter().zip(a).map(|(&gi, &v)| v - max[gi]).collect();
+            for v in &mut e {
+                *v = super::host_mlp::exp_non_positive(*v);
+            }
+            let sum = inv_sum; // Σe first, inverted in place below
+            sum.fill(0.0);
+            for ((&gi, &ev), &uv) in idx.iter().zip(&e).zip(u) {
+                sum[gi] += ev;
+                res[gi] += ev * uv;
+            }
+            for (r, s) in res.iter_mut().zip(sum.iter_mut()) {
+                // an empty group has no members: its sum stays 0, as scatter-add gives
+                *s = if *s > 0.0 { 1.0 / *s } else { 0.0 };
+                *r *= *s;
+            }
+        });
+    GroupSoftmaxRows { res, max, inv_sum }
+}
+
+#[derive(Debug)]
+struct GroupSoftmaxBackward;
+
+/// a, u (contiguous), the indices, the per-group res / max / 1/Σ, `[B, C, N]` and G.
+type GroupSoftmaxState = (
+    FlexTensor,
+    FlexTensor,
+    Arc<Vec<usize>>,
+    Arc<Vec<f32>>,
+    Arc<Vec<f32>>,
+    Arc<Vec<f32>>,
+    [usize; 3],
+    usize,
+);
+
+impl Backward<Flex, 2> for GroupSoftmaxBackward {
+    type State = GroupSoftmaxState;
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [node_a, node_u] = ops.parents;
+        let grad = contiguous(&grads.consume::<Flex>(&ops.node));
+        let (a, u, idx, res, max, inv_sum, dims, g) = ops.state;
+        let [b, c, n] = dims;
+        let (a, u, dres) = (host_f32(&a), host_f32(&u), host_f32(&grad));
+        // w = e^(a − max)/Σ; du = w·dres[g]; da = w·dres[g]·(u − res[g])
+        let mut da = vec![0f32; b * c * n];
+        let mut du = vec![0f32; b * c * n];
+        da.par_chunks_mut(n.max(1)).zip(du.par_chunks_mut(n.max(1))).enumerate().for_each(
+            |(row, (da, du))| {
+                let span = row * n..(row + 1) * n;
+                let groups = row * g..(row + 1) * g;
+                let (a, u) = (&a[span.clone()], &u[span]);
+                let (res, max) = (&res[groups.clone()], &max[groups.clone()]);
+                let (inv_sum, dres) = (&inv_sum[groups.clone()], &dres[groups]);
+                let idx = &idx[(row / c) * n..(row / c + 1) * n];
+                for (i, &gi) in idx.iter().enumerate() {
+                    da[i] = a[i] - max[gi];
+                }
+                for v in da.iter_mut() {
+                    *v = super::host_mlp::exp_non_positive(*v);
+                }
+                for (i, &gi) in idx.iter().enumerate() {
+                    let wd = da[i] * inv_sum[gi] * dres[gi];
+                    du[i] = wd;
+                    da[i] = wd * (u[i] - res[gi]);
+                }
+            },
+        );
+        if let Some(node) = node_a {
+            grads.register::<Flex>(node.id, flex_from_vec(da, dims.to_vec()));
+        }
+        if let Some(node) = node_u {
+            grads.register::<Flex>(node.id, flex_from_vec(du, dims.to_vec()));
+        }
+    }
+}
+
+fn host_indices(idx: &Tensor<2, Int>, num_groups: usize) -> Vec<usize> {
+    let values = idx.to_data().convert::<i64>().try_into_vec::<i64>().expect("i64 indices");
+    values
+        .into_iter()
+        .map(|v| {
+            assert!(
+                (0..num_groups as i64).contains(&v),
+                "group_softmax_sum: index {v} outside 0..{num_groups}"
+            );
+            v as usize
+        })
+        .collect()
+}
+
+/// `res[b, c, g] = Σ_{n: idx[b, n] = g} softmax(attn[b, c, members of g])_n · values[b, c, n]`
+/// as host loops on flex (both with and without autodiff), `None` elsewhere so the caller
+/// runs the tensor-op composition. Empty groups give 0.
+///
+/// Replaces the ~10 full-size tensor ops of the scattered softmax and its weighted sum
+/// (gathers of the group max and sum, exp, divisions, scatter-adds) and their backward
+/// passes with two passes forward and one backward.
+///
+/// # Shapes
+/// - `attn`, `values`: `[B, C, N]`
+/// - `idx`: `[B, N]`, entries in `0..num_groups`
+/// - output: `[B, C, num_groups]`
+pub fn group_softmax_sum(
+    attn: &Tensor<3>,
+    values: &Tensor<3>,
+    idx: &Tensor<2, Int>,
+    num_groups: usize,
+) -> Option<Tensor<3>> {
+    let device = attn.device();
+    let dims = attn.dims();
+    assert_eq!(values.dims(), dims, "group_softmax_sum: attn and values shapes differ");
+    assert_eq!(idx.dims(), [dims[0], dims[2]], "group_softmax_sum: idx must be [B, N]");
+    let out_shape = vec![dims[0], dims[1], num_groups];
+    if matches!(device.as_dispatch(), DispatchDevice::Flex(_)) {
+        let a = contiguous(&flex(attn.clone()));
+        let u = contiguous(&flex(values.clone()));
+        let idx = host_indices(idx, num_groups);
+        let rows = group_softmax_forward(host_f32(&a), host_f32(&u), &idx, dims, num_groups);
+        return Some(inner(flex_from_vec(rows.res, out_shape)));
+    }
+    if !is_flex_autodiff(&device) {
+        return None;
+    }
+    let (a, u) = (into_ad(attn.clone()), into_ad(values.clone()));
+    let idx = host_indices(idx, num_groups);
+    let (ac, uc) = (contiguous(a.primitive()), contiguous(u.primitive()));
+    let rows = group_softmax_forward(host_f32(&ac), host_f32(&uc), &idx, dims, num_groups);
+    let res = Arc::new(rows.res);
+    let out = flex_from_vec(res.as_ref().clone(), out_shape);
+    let out = match GroupSoftmaxBackward
+        .prepare::<NoCheckpointing>([a.node(), u.node()])
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(prep) => {
+            let state = (
+                ac,
+                uc,
+                Arc::new(idx),
+                res,
+                Arc::new(rows.max),
+                Arc::new(rows.inv_sum),
+                dims,
+                num_groups,
+            );
+            prep.finish(state, out)
+        }
+        OpsKind::UnTracked(prep) => prep.finish(out),
+    };
+    Some(from_ad(out))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::nn::conv::Conv2dConfig;
+    use burn::nn::{BatchNormConfig, PaddingConfig2d};
+    use burn::tensor::Distribution;
+
+    /// f32 sums of a few thousand terms in a different order than Burn's kernels.
+    const REL_TOL: f32 = 1e-5;
+
+    fn rel_diff<const D: usize>(a: Tensor<D>, b: Tensor<D>) -> f32 {
+        let scale = b.clone().abs().max().into_scalar::<f32>().max(1e-12);
+        (a - b).abs().max().into_scalar::<f32>() / scale
+    }
+
+    #[test]
+    fn conv2d_matches_burn_values_and_gradients() {
+        let device = Device::flex().autodiff();
+        assert!(is_flex_autodiff(&device) && !is_flex_autodiff(&Device::flex()));
+        // distinct sizes; an asymmetric kernel and padding cover the index order
+        let [b, cin, cout, h, w] = [2, 3, 5, 7, 11];
+        for (kernel, pad) in [([3, 3], [1, 1]), ([3, 5], [1, 2]), ([1, 3], [0, 0])] {
+            let conv = Conv2dConfig::new([cin, cout], kernel)
+                .with_padding(PaddingConfig2d::Explicit(pad[0], pad[1], pad[0], pad[1]))
+                .init(&device);
+            let x =
+                Tensor::<4>::random([b, cin, h, w], Distribution::Default, &device).require_grad();
+            let options = ConvOptions::new([1, 1], pad, [1, 1], 1);
+            let bias = conv.bias.as_ref().unwrap().val();
+            let ours = conv2d(&x, &conv.weight.val(), &bias, &options).expect("custom path");
+            let reference = conv.forward(x.clone());
+            assert_eq!(ours.dims(), reference.dims());
+            assert!(rel_diff(ours.clone(), reference.clone()) < REL_TOL);
+            let weights = Tensor::<4>::random(ours.dims(), Distribution::Default, &device);
+            let g_ours = (ours * weights.clone()).sum().backward();
+            let g_ref = (reference * weights).sum().backward();
+            let gx = |g: &burn::tensor::Gradients| x.grad(g).unwrap();
+            assert!(rel_diff(gx(&g_ours), gx(&g_ref)) < REL_TOL, "x grad {kernel:?}");
+            let gw = |g: &burn::tensor::Gradients| conv.weight.grad(g).unwrap();
+            assert!(rel_diff(gw(&g_ours), gw(&g_ref)) < REL_TOL, "weight grad {kernel:?}");
+            let gb = |g: &burn::tensor::Gradients| conv.bias.as_ref().unwrap().grad(g).unwrap();
+            assert!(rel_diff(gb(&g_ours), gb(&g_ref)) < REL_TOL, "bias grad {kernel:?}");
+        }
+    }
+
+    #[test]
+    fn conv2d_declines_what_it_does_not_cover() {
+        let device = Device::flex().autodiff();
+        let x = Tensor::<4>::zeros([1, 2, 5, 6], &device);
+        let w = Tensor::<4>::zeros([3, 2, 3, 3], &device);
+        let bias = Tensor::<1>::zeros([3], &device);
+        let strided = ConvOptions::new([2, 2], [1, 1], [1, 1], 1);
+        assert!(conv2d(&x, &w, &bias, &strided).is_none());
+        let plain = ConvOptions::new([1, 1], [1, 1], [1, 1], 1);
+        let flex = Device::flex();
+        let on_flex = |t: Tensor<4>| Tensor::<4>::from_data(t.into_data(), &flex);
+        let b_flex = Tensor::<1>::zeros([3], &flex);
+        assert!(conv2d(&on_flex(x), &on_flex(w), &b_flex, &plain).is_none());
+    }
+
+    #[test]
+    fn batch_norm_matches_burn_values_statistics_and_gradients() {
+        let device = Device::flex().autodiff();
+        let [b, c, h, w] = [3, 4, 5, 6];
+        let bn = BatchNormConfig::new(c).init(&device);
+        let x = Tensor::<4>::random([b, c, h, w], Distribution::Normal(2.0, 3.0), &device)
+            .require_grad();
+        let gamma = Tensor::<1>::random([c], Distribution::Default, &device).require_grad();
+        let beta = Tensor::<1>::random([c], Distribution::Default, &device).require_grad();
+        let ours = batch_norm_train(&x, &gamma, &beta, bn.epsilon).expect("custom path");
+        let reference = burn::tensor::module::batch_norm_train(
+            x.clone(),
+            gamma.clone(),
+            beta.clone(),
+            bn.epsilon,
+        );
+        assert!(rel_diff(ours.output.clone(), reference.output.clone()) < REL_TOL);
+        assert!(rel_diff(ours.mean.clone(), reference.mean.clone().detach()) < REL_TOL);
+        assert!(rel_diff(ours.variance.clone(), reference.variance.clone().detach()) < REL_TOL);
+        let weights = Tensor::<4>::random([b, c, h, w], Distribution::Default, &device);
+        let g_ours = (ours.output * weights.clone()).sum().backward();
+        let g_ref = (reference.output * weights).sum().backward();
+        assert!(rel_diff(x.grad(&g_ours).unwrap(), x.grad(&g_ref).unwrap()) < 1e-4);
+        assert!(rel_diff(gamma.grad(&g_ours).unwrap(), gamma.grad(&g_ref).unwrap()) < REL_TOL);
+        assert!(rel_diff(beta.grad(&g_ours).unwrap(), beta.grad(&g_ref).unwrap()) < REL_TOL);
+    }
+
+    #[test]
+    fn batch_norm_on_a_rank_3_input_and_a_non_contiguous_one() {
+        let device = Device::flex().autodiff();
+        let [b, c, n] = [2, 3, 7];
+        let x = Tensor::<3>::random([b, n, c], Distribution::Default, &device)
+            .require_grad()
+            .swap_dims(1, 2); // [B, C, N], strided
+        let gamma = Tensor::<1>::ones([c], &device);
+        let beta = Tensor::<1>::zeros([c], &device);
+        let ours = batch_norm_train(&x, &gamma, &beta, 1e-5).unwrap();
+        let reference =
+            burn::tensor::module::batch_norm_train(x.clone(), gamma.clone(), beta.clone(), 1e-5);
+        assert_eq!(ours.output.dims(), [b, c, n]);
+        assert!(rel_diff(ours.output, reference.output) < REL_TOL);
+    }
+
+    #[test]
+    fn group_softmax_sum_matches_the_composition_with_and_without_autodiff() {
+        use crate::ops::group_softmax_sum_composed;
+        let [b, c, n, g] = [2, 3, 37, 6];
+        // group 5 of sample 0 and group 0 of sample 1 stay empty
+        let idx: Vec<i64> = (0..b * n)
+            .map(|k| if k < n { (k * 7 % 5) as i64 } else { 1 + (k * 3 % 5) as i64 })
+            .collect();
+        for device in [Device::flex().autodiff(), Device::flex()] {
+            let idx = Tensor::<2, Int>::from_data(TensorData::new(idx.clone(), [b, n]), &device);
+            let a = Tensor::<3>::random([b, c, n], Distribution::Normal(0.0, 4.0), &device);
+            let u = Tensor::<3>::random([b, c, n], Distribution::Default, &device);
+            let (a, u) =
+                if device.is_autodiff() { (a.require_grad(), u.require_grad()) } else { (a, u) };
+            let ours = group_softmax_sum(&a, &u, &idx, g).expect("flex path");
+            let reference = group_softmax_sum_composed(a.clone(), u.clone(), idx.clone(), g);
+            assert_eq!(ours.dims(), [b, c, g]);
+            assert!(rel_diff(ours.clone(), reference.clone()) < REL_TOL);
+            let empty = ours.clone().slice([0..1, 0..c, 5..6]).abs().max().into_scalar::<f32>();
+            assert_eq!(empty, 0.0, "an empty group sums to 0");
+            if device.is_autodiff() {
+                let w = Tensor::<3>::random([b, c, g], Distribution::Default, &device);
+                let g_ours = (ours * w.clone()).sum().backward();
+                let g_ref = (reference * w).sum().backward();
+                assert!(rel_diff(a.grad(&g_ours).unwrap(), a.grad(&g_ref).unwrap()) < REL_TOL);
+                assert!(rel_diff(u.grad(&g_ours).unwrap(), u.grad(&g_ref).unwrap()) < REL_TOL);
+            }
+        }
+    }
+}
