@@ -52,6 +52,7 @@ fn arg(name: &str) -> Option<String> {
 
 fn main() {
     cfi2p_model::alloc::keep_freed_pages();
+    cfi2p_model::threads::main_thread_joins_pool().expect("rayon pool");
     let backend: Backend = arg("--backend").map_or(Backend::Flex, |b| b.parse().expect("backend"));
     let runs: usize = arg("--runs").map_or(3, |r| r.parse().expect("runs"));
     let train_batches: Vec<usize> = arg("--train-batches")

@@ -29,6 +29,7 @@ pub mod image;
 pub mod matching;
 pub mod ops;
 pub mod point;
+pub mod threads;
 pub mod transformer;
 pub mod weights;
 

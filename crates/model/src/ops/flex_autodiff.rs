@@ -13,7 +13,7 @@
 
 use burn::prelude::*;
 use burn::tensor::module::BatchNormTrainOutput;
-use burn::tensor::ops::{ConvOptions, PadMode};
+use burn::tensor::ops::ConvOptions;
 use burn_backend::ops::ModuleOps;
 use burn_backend::tensor::FloatTensor;
 use burn_dispatch::backends::autodiff::NodeId;
@@ -103,8 +103,8 @@ impl Backward<Flex, 3> for Conv2dBackward {
             grads.register::<Flex>(node.id, gx);
         }
         if let Some(node) = node_weight {
-            let gw =
-                conv2d_weight_grad(inner(x), grad_t.clone(), inner::<4>(weight).dims(), &options);
+            let weight_dims = inner::<4>(weight).dims();
+            let gw = conv2d_weight_grad(&x, grad_t.clone(), weight_dims, &options);
             grads.register::<Flex>(node.id, flex(gw));
         }
         if let Some(node) = node_bias {
@@ -116,28 +116,31 @@ impl Backward<Flex, 3> for Conv2dBackward {
 }
 
 /// The weight gradient `Σ_b grad[b] · im2col(x[b])ᵀ`, one sample at a time so the im2col
-/// matrix (9·Cin × H·W, 189 MB for 64 channels at 160 × 512) exists once.
+/// matrix (9·Cin × Ho·Wo, 189 MB for 64 channels at 160 × 512) exists once.
 fn conv2d_weight_grad(
-    x: Tensor<4>,
+    x: &FlexTensor,
     grad: Tensor<4>,
     weight_dims: [usize; 4],
     options: &ConvOptions<2>,
 ) -> Tensor<4> {
     let [cout, cin, kh, kw] = weight_dims;
     let [b, _, ho, wo] = grad.dims();
-    let [(pt, pb), (pl, pr)] = options.padding;
-    let [sh, sw] = options.stride;
-    let x = x.pad((pl, pr, pt, pb), PadMode::Constant(0.0));
+    let x = contiguous(x);
+    let dims = x.layout().shape().to_vec();
+    let [h, w] = [dims[2], dims[3]];
+    let xs = host_f32(&x);
+    let geometry = Im2col {
+        input: [h, w],
+        kernel: [kh, kw],
+        stride: options.stride,
+        pad: options.padding_begin(),
+        output: [ho, wo],
+    };
     let mut acc: Option<Tensor<2>> = None;
     for bi in 0..b {
-        // [1, Cin, Ho, Wo, kh, kw] view → rows ordered (cin, ky, kx) like the weight
-        let windows: Tensor<6> =
-            x.clone().narrow(0, bi, 1).unfold::<5, usize>(2, kh, sh).unfold::<6, usize>(3, kw, sw);
-        let cols = windows
-            .narrow(2, 0, ho)
-            .narrow(3, 0, wo)
-            .permute([0, 1, 4, 5, 2, 3])
-            .reshape([cin * kh * kw, ho * wo]);
+        let plane = &xs[bi * cin * h * w..(bi + 1) * cin * h * w];
+        let cols =
+            inner::<2>(flex_from_vec(geometry.cols(plane, cin), vec![cin * kh * kw, ho * wo]));
         let g = grad.clone().narrow(0, bi, 1).reshape([cout, ho * wo]);
         let part = g.matmul(cols.transpose());
         acc = Some(match acc {
@@ -148,11 +151,55 @@ fn conv2d_weight_grad(
     acc.expect("batch of at least one").reshape([cout, cin, kh, kw])
 }
 
-/// Whether [`conv2d`] takes the custom path for these options: ungrouped, undilated,
-/// stride 1 (at stride 2 the strided im2col copy costs what the GEMM saves).
-fn conv2d_supported(weight_dims: [usize; 4], options: &ConvOptions<2>) -> bool {
-    let [_, _, kh, kw] = weight_dims;
-    options.groups == 1 && options.dilation == [1, 1] && options.stride == [1, 1] && kh * kw > 1
+/// The window geometry of an undilated 2-D convolution.
+struct Im2col {
+    input: [usize; 2],
+    kernel: [usize; 2],
+    stride: [usize; 2],
+    pad: [usize; 2],
+    output: [usize; 2],
+}
+
+impl Im2col {
+    /// `cols[(ci, ky, kx), (oy, ox)] = x[ci, oy·sh + ky − pt, ox·sw + kx − pl]` (0 outside), for
+    /// one sample `x: [Cin, H, W]`; rows in the weight's `(cin, ky, kx)` order.
+    fn cols(&self, x: &[f32], cin: usize) -> Vec<f32> {
+        let ([h, w], [kh, kw], [sh, sw], [pt, pl], [ho, wo]) =
+            (self.input, self.kernel, self.stride, self.pad, self.output);
+        let mut cols = vec![0f32; cin * kh * kw * ho * wo];
+        cols.par_chunks_mut((ho * wo).max(1)).enumerate().for_each(|(r, dst)| {
+            let (ci, ky, kx) = (r / (kh * kw), (r / kw) % kh, r % kw);
+            let plane = &x[ci * h * w..(ci + 1) * h * w];
+            // the output columns whose input column ox·sw + kx − pl lies in 0..w
+            let ox_lo = pl.saturating_sub(kx).div_ceil(sw);
+            let ox_hi = (w + pl).saturating_sub(kx).div_ceil(sw).min(wo);
+            for oy in 0..ho {
+                let Some(iy) = (oy * sh + ky).checked_sub(pt).filter(|&iy| iy < h) else {
+                    continue; // a padding row: stays 0
+                };
+                let src = &plane[iy * w..(iy + 1) * w];
+                let row = &mut dst[oy * wo..(oy + 1) * wo];
+                if ox_lo >= ox_hi {
+                    continue;
+                }
+                let ix_lo = ox_lo * sw + kx - pl;
+                if sw == 1 {
+                    row[ox_lo..ox_hi].copy_from_slice(&src[ix_lo..ix_lo + (ox_hi - ox_lo)]);
+                } else {
+                    for (o, v) in row[ox_lo..ox_hi].iter_mut().zip(src[ix_lo..].iter().step_by(sw))
+                    {
+                        *o = *v;
+                    }
+                }
+            }
+        });
+        cols
+    }
+}
+
+/// Whether [`conv2d`] takes the custom path for these options: ungrouped and undilated.
+fn conv2d_supported(options: &ConvOptions<2>) -> bool {
+    options.groups == 1 && options.dilation == [1, 1]
 }
 
 /// `conv2d(x, weight, bias)` with the GEMM weight gradient on flex autodiff (see the module
@@ -168,7 +215,7 @@ pub fn conv2d(
     bias: &Tensor<1>,
     options: &ConvOptions<2>,
 ) -> Option<Tensor<4>> {
-    if !is_flex_autodiff(&x.device()) || !conv2d_supported(weight.dims(), options) {
+    if !is_flex_autodiff(&x.device()) || !conv2d_supported(options) {
         return None;
     }
     let (x, weight, bias) = (into_ad(x.clone()), into_ad(weight.clone()), into_ad(bias.clone()));
@@ -218,19 +265,22 @@ where
         .collect()
 }
 
-/// `Σ_{i<n} f(i)` with 16 independent f32 lanes (so it vectorises, and each lane sums n/16
+/// `Σ_i f(a_i, b_i)` in 16 independent f32 lanes (so it vectorises, and each lane sums n/16
 /// terms), the lanes added in f64.
 #[inline(always)]
-fn lane_sum(n: usize, f: impl Fn(usize) -> f32) -> f64 {
+fn lane_sum(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32) -> f64 {
     const LANES: usize = 16;
     let mut acc = [0f32; LANES];
-    let full = n / LANES * LANES;
-    for base in (0..full).step_by(LANES) {
-        for (l, a) in acc.iter_mut().enumerate() {
-            *a += f(base + l);
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let tail: f64 =
+        ca.remainder().iter().zip(cb.remainder()).map(|(&x, &y)| f64::from(f(x, y))).sum();
+    for (x, y) in ca.zip(cb) {
+        let (x, y): (&[f32; LANES], &[f32; LANES]) =
+            (x.try_into().expect("exact chunk"), y.try_into().expect("exact chunk"));
+        for l in 0..LANES {
+            acc[l] += f(x[l], y[l]);
         }
     }
-    let tail: f64 = (full..n).map(|i| f64::from(f(i))).sum();
     acc.iter().map(|&a| f64::from(a)).sum::<f64>() + tail
 }
 
@@ -266,8 +316,7 @@ impl Backward<Flex, 3> for BatchNormBackward {
         let sums = per_channel(dims, |bi, ch| {
             let (m, r) = (mean[ch], inv_std[ch]);
             let (gs, xs) = (&gs[row(bi, ch)], &xs[row(bi, ch)]);
-            let sgx = lane_sum(gs.len(), |i| gs[i] * (xs[i] - m) * r);
-            (sgx, lane_sum(gs.len(), |i| gs[i]))
+            (lane_sum(gs, xs, |g, x| g * (x - m) * r), lane_sum(gs, gs, |g, _| g))
         });
         let n = (b * s) as f64;
         if let Some(node) = node_x {
@@ -322,13 +371,13 @@ pub fn batch_norm_train<const D: usize>(
     // two-pass statistics: the mean, then the centred sum of squares
     let sums = per_channel(dims, |bi, ch| {
         let xs = &xs[row(bi, ch)];
-        (lane_sum(xs.len(), |i| xs[i]), 0.0)
+        (lane_sum(xs, xs, |x, _| x), 0.0)
     });
     let n = (b * s) as f64;
     let mean: Vec<f64> = sums.iter().map(|v| v.0 / n).collect();
     let sq = per_channel(dims, |bi, ch| {
         let (m, xs) = (mean[ch] as f32, &xs[row(bi, ch)]);
-        (lane_sum(xs.len(), |i| (xs[i] - m) * (xs[i] - m)), 0.0)
+        (lane_sum(xs, xs, |x, _| (x - m) * (x - m)), 0.0)
     });
     let variance: Vec<f64> = sq.iter().map(|v| v.0 / n).collect();
     let mean_f: Vec<f32> = mean.iter().map(|&m| m as f32).collect();
@@ -547,6 +596,135 @@ pub fn group_softmax_sum(
     Some(from_ad(out))
 }
 
+// ---------------------------------------------------------------------------------------------
+// softmax over the K neighbours (dim 2 of [B, N, K, C]), then the weighted sum
+
+/// `(res, max, 1/Σ)` per `(b, n)` and channel of [`neighbour_softmax_sum`]'s forward.
+fn neighbour_softmax_forward(a: &[f32], u: &[f32], k: usize, c: usize) -> [Vec<f32>; 3] {
+    let blocks = a.len() / (k * c).max(1);
+    let (mut res, mut max, mut inv_sum) =
+        (vec![0f32; blocks * c], vec![0f32; blocks * c], vec![0f32; blocks * c]);
+    res.par_chunks_mut(c.max(1))
+        .zip(max.par_chunks_mut(c.max(1)))
+        .zip(inv_sum.par_chunks_mut(c.max(1)))
+        .enumerate()
+        .for_each(|(blk, ((res, max), inv_sum))| {
+            let (a, u) = (&a[blk * k * c..(blk + 1) * k * c], &u[blk * k * c..(blk + 1) * k * c]);
+            max.fill(f32::NEG_INFINITY);
+            for row in a.chunks_exact(c) {
+                for (m, &v) in max.iter_mut().zip(row) {
+                    *m = m.max(v);
+                }
+            }
+            inv_sum.fill(0.0);
+            res.fill(0.0);
+            for (ar, ur) in a.chunks_exact(c).zip(u.chunks_exact(c)) {
+                for ((((s, r), &m), &av), &uv) in
+                    inv_sum.iter_mut().zip(res.iter_mut()).zip(max.iter()).zip(ar).zip(ur)
+                {
+                    let e = super::host_mlp::exp_non_positive(av - m);
+                    *s += e;
+                    *r += e * uv;
+                }
+            }
+            for (r, s) in res.iter_mut().zip(inv_sum.iter_mut()) {
+                *s = 1.0 / *s; // ≥ 1: the max term contributes e^0
+                *r *= *s;
+            }
+        });
+    [res, max, inv_sum]
+}
+
+#[derive(Debug)]
+struct NeighbourSoftmaxBackward;
+
+impl Backward<Flex, 2> for NeighbourSoftmaxBackward {
+    /// a, u (contiguous), res / max / 1/Σ per (b, n, c), the input shape.
+    type State = (FlexTensor, FlexTensor, Arc<[Vec<f32>; 3]>, [usize; 4]);
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [node_a, node_u] = ops.parents;
+        let grad = contiguous(&grads.consume::<Flex>(&ops.node));
+        let (a, u, stats, dims) = ops.state;
+        let [_, _, k, c] = dims;
+        let (a, u, dres) = (host_f32(&a), host_f32(&u), host_f32(&grad));
+        let [res, max, inv_sum] = stats.as_ref();
+        let mut da = vec![0f32; a.len()];
+        let mut du = vec![0f32; a.len()];
+        // w = e^(a − max)/Σ; du = w·dres; da = w·dres·(u − res)
+        da.par_chunks_mut((k * c).max(1))
+            .zip(du.par_chunks_mut((k * c).max(1)))
+            .enumerate()
+            .for_each(|(blk, (da, du))| {
+                let span = blk * k * c..(blk + 1) * k * c;
+                let chans = blk * c..(blk + 1) * c;
+                let (a, u) = (&a[span.clone()], &u[span]);
+                let (res, max) = (&res[chans.clone()], &max[chans.clone()]);
+                let (inv_sum, dres) = (&inv_sum[chans.clone()], &dres[chans]);
+                for (((dar, dur), ar), ur) in da
+                    .chunks_exact_mut(c)
+                    .zip(du.chunks_exact_mut(c))
+                    .zip(a.chunks_exact(c))
+                    .zip(u.chunks_exact(c))
+                {
+                    for j in 0..c {
+                        let w = super::host_mlp::exp_non_positive(ar[j] - max[j]) * inv_sum[j];
+                        let wd = w * dres[j];
+                        dur[j] = wd;
+                        dar[j] = wd * (ur[j] - res[j]);
+                    }
+                }
+            });
+        let shape = dims.to_vec();
+        if let Some(node) = node_a {
+            grads.register::<Flex>(node.id, flex_from_vec(da, shape.clone()));
+        }
+        if let Some(node) = node_u {
+            grads.register::<Flex>(node.id, flex_from_vec(du, shape));
+        }
+    }
+}
+
+/// `res[b, n, c] = Σ_k softmax_k(attn[b, n, ·, c])_k · values[b, n, k, c]` as host loops on
+/// flex (with and without autodiff), `None` elsewhere so the caller runs
+/// `(softmax(attn, 2) · values).sum_dim(2)`. The kNN point transformer's vector attention.
+///
+/// # Shapes
+/// - `attn`, `values`: `[B, N, K, C]`
+/// - output: `[B, N, C]`
+pub fn neighbour_softmax_sum(attn: &Tensor<4>, values: &Tensor<4>) -> Option<Tensor<3>> {
+    let device = attn.device();
+    let dims = attn.dims();
+    assert_eq!(values.dims(), dims, "neighbour_softmax_sum: attn and values shapes differ");
+    let [b, n, k, c] = dims;
+    if k == 0 {
+        return None;
+    }
+    let out_shape = vec![b, n, c];
+    if matches!(device.as_dispatch(), DispatchDevice::Flex(_)) {
+        let a = contiguous(&flex(attn.clone()));
+        let u = contiguous(&flex(values.clone()));
+        let [res, _, _] = neighbour_softmax_forward(host_f32(&a), host_f32(&u), k, c);
+        return Some(inner(flex_from_vec(res, out_shape)));
+    }
+    if !is_flex_autodiff(&device) {
+        return None;
+    }
+    let (a, u) = (into_ad(attn.clone()), into_ad(values.clone()));
+    let (ac, uc) = (contiguous(a.primitive()), contiguous(u.primitive()));
+    let stats = neighbour_softmax_forward(host_f32(&ac), host_f32(&uc), k, c);
+    let out = flex_from_vec(stats[0].clone(), out_shape);
+    let out = match NeighbourSoftmaxBackward
+        .prepare::<NoCheckpointing>([a.node(), u.node()])
+        .compute_bound()
+        .stateful()
+    {
+        OpsKind::Tracked(prep) => prep.finish((ac, uc, Arc::new(stats), dims), out),
+        OpsKind::UnTracked(prep) => prep.finish(out),
+    };
+    Some(from_ad(out))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -568,13 +746,22 @@ mod tests {
         assert!(is_flex_autodiff(&device) && !is_flex_autodiff(&Device::flex()));
         // distinct sizes; an asymmetric kernel and padding cover the index order
         let [b, cin, cout, h, w] = [2, 3, 5, 7, 11];
-        for (kernel, pad) in [([3, 3], [1, 1]), ([3, 5], [1, 2]), ([1, 3], [0, 0])] {
+        let cases = [
+            ([3, 3], [1, 1], [1, 1]),
+            ([3, 5], [1, 2], [1, 1]),
+            ([1, 3], [0, 0], [1, 1]),
+            ([1, 1], [0, 0], [1, 1]),
+            ([3, 3], [1, 1], [2, 2]),
+            ([3, 3], [0, 1], [2, 3]),
+        ];
+        for (kernel, pad, stride) in cases {
             let conv = Conv2dConfig::new([cin, cout], kernel)
+                .with_stride(stride)
                 .with_padding(PaddingConfig2d::Explicit(pad[0], pad[1], pad[0], pad[1]))
                 .init(&device);
             let x =
                 Tensor::<4>::random([b, cin, h, w], Distribution::Default, &device).require_grad();
-            let options = ConvOptions::new([1, 1], pad, [1, 1], 1);
+            let options = ConvOptions::new(stride, pad, [1, 1], 1);
             let bias = conv.bias.as_ref().unwrap().val();
             let ours = conv2d(&x, &conv.weight.val(), &bias, &options).expect("custom path");
             let reference = conv.forward(x.clone());
@@ -584,11 +771,14 @@ mod tests {
             let g_ours = (ours * weights.clone()).sum().backward();
             let g_ref = (reference * weights).sum().backward();
             let gx = |g: &burn::tensor::Gradients| x.grad(g).unwrap();
-            assert!(rel_diff(gx(&g_ours), gx(&g_ref)) < REL_TOL, "x grad {kernel:?}");
+            assert!(rel_diff(gx(&g_ours), gx(&g_ref)) < REL_TOL, "x grad {kernel:?} {stride:?}");
             let gw = |g: &burn::tensor::Gradients| conv.weight.grad(g).unwrap();
-            assert!(rel_diff(gw(&g_ours), gw(&g_ref)) < REL_TOL, "weight grad {kernel:?}");
+            assert!(
+                rel_diff(gw(&g_ours), gw(&g_ref)) < REL_TOL,
+                "weight grad {kernel:?} {stride:?}"
+            );
             let gb = |g: &burn::tensor::Gradients| conv.bias.as_ref().unwrap().grad(g).unwrap();
-            assert!(rel_diff(gb(&g_ours), gb(&g_ref)) < REL_TOL, "bias grad {kernel:?}");
+            assert!(rel_diff(gb(&g_ours), gb(&g_ref)) < REL_TOL, "bias grad {kernel:?} {stride:?}");
         }
     }
 
@@ -598,8 +788,8 @@ mod tests {
         let x = Tensor::<4>::zeros([1, 2, 5, 6], &device);
         let w = Tensor::<4>::zeros([3, 2, 3, 3], &device);
         let bias = Tensor::<1>::zeros([3], &device);
-        let strided = ConvOptions::new([2, 2], [1, 1], [1, 1], 1);
-        assert!(conv2d(&x, &w, &bias, &strided).is_none());
+        let dilated = ConvOptions::new([1, 1], [1, 1], [2, 2], 1);
+        assert!(conv2d(&x, &w, &bias, &dilated).is_none());
         let plain = ConvOptions::new([1, 1], [1, 1], [1, 1], 1);
         let flex = Device::flex();
         let on_flex = |t: Tensor<4>| Tensor::<4>::from_data(t.into_data(), &flex);
@@ -672,6 +862,30 @@ mod tests {
             assert_eq!(empty, 0.0, "an empty group sums to 0");
             if device.is_autodiff() {
                 let w = Tensor::<3>::random([b, c, g], Distribution::Default, &device);
+                let g_ours = (ours * w.clone()).sum().backward();
+                let g_ref = (reference * w).sum().backward();
+                assert!(rel_diff(a.grad(&g_ours).unwrap(), a.grad(&g_ref).unwrap()) < REL_TOL);
+                assert!(rel_diff(u.grad(&g_ours).unwrap(), u.grad(&g_ref).unwrap()) < REL_TOL);
+            }
+        }
+    }
+
+    #[test]
+    fn neighbour_softmax_sum_matches_the_composition_with_and_without_autodiff() {
+        let [b, n, k, c] = [2, 5, 3, 7];
+        for device in [Device::flex().autodiff(), Device::flex()] {
+            let a = Tensor::<4>::random([b, n, k, c], Distribution::Normal(0.0, 4.0), &device);
+            let u = Tensor::<4>::random([b, n, k, c], Distribution::Default, &device);
+            let (a, u) =
+                if device.is_autodiff() { (a.require_grad(), u.require_grad()) } else { (a, u) };
+            let ours = neighbour_softmax_sum(&a, &u).expect("flex path");
+            let reference = (burn::tensor::activation::softmax(a.clone(), 2) * u.clone())
+                .sum_dim(2)
+                .reshape([b, n, c]);
+            assert_eq!(ours.dims(), [b, n, c]);
+            assert!(rel_diff(ours.clone(), reference.clone()) < REL_TOL);
+            if device.is_autodiff() {
+                let w = Tensor::<3>::random([b, n, c], Distribution::Default, &device);
                 let g_ours = (ours * w.clone()).sum().backward();
                 let g_ref = (reference * w).sum().backward();
                 assert!(rel_diff(a.grad(&g_ours).unwrap(), a.grad(&g_ref).unwrap()) < REL_TOL);

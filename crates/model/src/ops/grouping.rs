@@ -121,6 +121,22 @@ pub fn group_softmax_sum_composed(
     scatter_sum_columns(attn * values, idx, num_groups)
 }
 
+/// Softmax over the K neighbours (dim 2) per channel, then the weighted sum of `values`: the
+/// kNN point transformer's vector attention. One fused host op on flex
+/// ([`super::flex_autodiff::neighbour_softmax_sum`]), the tensor-op composition elsewhere.
+///
+/// # Shapes
+/// - `attn`, `values`: `[B, N, K, C]`
+/// - output: `[B, N, C]`
+pub fn neighbour_softmax_sum(attn: Tensor<4>, values: Tensor<4>) -> Tensor<3> {
+    #[cfg(feature = "flex")]
+    if let Some(res) = super::flex_autodiff::neighbour_softmax_sum(&attn, &values) {
+        return res;
+    }
+    let [b, n, _, c] = attn.dims();
+    (burn::tensor::activation::softmax(attn, 2) * values).sum_dim(2).reshape([b, n, c])
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

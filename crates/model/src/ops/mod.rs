@@ -15,7 +15,7 @@ pub use batch_norm::batch_norm;
 pub use conv2d::conv2d;
 pub use grouping::{
     flat_batch_index, gather_columns, gather_rows, group_softmax_sum, group_softmax_sum_composed,
-    scatter_max_columns, scatter_sum_columns,
+    neighbour_softmax_sum, scatter_max_columns, scatter_sum_columns,
 };
 pub use host_mlp::mlp_gelu_host;
 pub use knn::{knn_indices, nearest_indices, square_distance};

@@ -1,8 +1,8 @@
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::activation::{relu, softmax};
+use burn::tensor::activation::relu;
 
-use crate::ops::{gather_rows, knn_indices};
+use crate::ops::{gather_rows, knn_indices, neighbour_softmax_sum};
 
 /// The reference `KnnPointTransformer(d, d, k)` (Point Transformer, ICCV'21) on node tokens:
 /// `x = fc1(f)`; for neighbour j of i (k nearest by squared distance, itself included)
@@ -120,8 +120,7 @@ impl KnnPointTransformer {
         let v = gather_rows(self.w_vs.forward(x), knn).reshape([b, n, k, d]);
         let pos_enc = self.fc_delta.forward(xyz.unsqueeze_dim::<4>(2) - knn_xyz); // [B, N, K, d]
         let attn = self.fc_gamma.forward(q.unsqueeze_dim::<4>(2) - kk + pos_enc.clone());
-        let attn = softmax(attn.div_scalar((d as f64).sqrt()), 2);
-        let res = (attn * (v + pos_enc)).sum_dim(2).reshape([b, n, d]);
+        let res = neighbour_softmax_sum(attn.div_scalar((d as f64).sqrt()), v + pos_enc);
         (self.fc2.forward(res) + f).swap_dims(1, 2)
     }
 }

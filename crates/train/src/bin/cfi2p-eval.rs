@@ -3,7 +3,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::bail;
+use anyhow::{Context, bail};
 use cfi2p_geometry::pnp::PnpMethod;
 use cfi2p_model::Backend;
 use cfi2p_train::ExperimentConfig;
@@ -42,6 +42,7 @@ cfi2p_model::global_allocator!();
 
 fn main() -> anyhow::Result<()> {
     cfi2p_model::alloc::keep_freed_pages();
+    cfi2p_model::threads::main_thread_joins_pool().context("building the CPU thread pool")?;
     let args = Args::parse();
     let config = ExperimentConfig::from_file(&args.config)?;
     let out = match (&args.out, &args.checkpoint) {

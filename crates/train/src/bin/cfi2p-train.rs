@@ -39,6 +39,7 @@ cfi2p_model::global_allocator!();
 
 fn main() -> anyhow::Result<()> {
     cfi2p_model::alloc::keep_freed_pages();
+    cfi2p_model::threads::main_thread_joins_pool().context("building the CPU thread pool")?;
     let args = Args::parse();
     let run = match (&args.resume, &args.config) {
         (Some(dir), _) => {

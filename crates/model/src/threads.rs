@@ -1,0 +1,17 @@
+//! The CPU thread pool of our binaries: the main thread is one of rayon's workers.
+//!
+//! flex runs its kernels on rayon's global pool, by default one worker per core with the main
+//! thread only waiting on them. The serial parts of a step (autodiff bookkeeping, small ops)
+//! then run on a third thread while idle workers spin in `sched_yield`, and on two cores the
+//! three compete: 225 k involuntary context switches in a 22 s benchmark run. With the main
+//! thread as worker 0 the serial work runs where a worker would, and the coarse training step
+//! at B = 2 went from 7.9 to 6.1 s. Each binary calls [`main_thread_joins_pool`] first thing in
+//! `main` (the pool size stays rayon's: `RAYON_NUM_THREADS`, else one per core).
+
+/// Builds rayon's global pool with the calling thread as its worker 0.
+///
+/// # Errors
+/// If the global pool was already built (something used rayon before this call).
+pub fn main_thread_joins_pool() -> Result<(), rayon::ThreadPoolBuildError> {
+    rayon::ThreadPoolBuilder::new().use_current_thread().build_global()
+}
