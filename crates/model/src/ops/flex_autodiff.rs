@@ -265,12 +265,12 @@ where
         .collect()
 }
 
-/// `Σ_i f(a_i, b_i)` in 16 independent f32 lanes (so it vectorises, and each lane sums n/16
-/// terms), the lanes added in f64.
+/// `Σ_i f(a_i, b_i)` with the terms in f32 and 8 independent f64 accumulators (so it
+/// vectorises; f64 because BN's sums over ~10⁵ terms per channel nearly cancel).
 #[inline(always)]
 fn lane_sum(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32) -> f64 {
-    const LANES: usize = 16;
-    let mut acc = [0f32; LANES];
+    const LANES: usize = 8;
+    let mut acc = [0f64; LANES];
     let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
     let tail: f64 =
         ca.remainder().iter().zip(cb.remainder()).map(|(&x, &y)| f64::from(f(x, y))).sum();
@@ -278,10 +278,10 @@ fn lane_sum(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32) -> f64 {
         let (x, y): (&[f32; LANES], &[f32; LANES]) =
             (x.try_into().expect("exact chunk"), y.try_into().expect("exact chunk"));
         for l in 0..LANES {
-            acc[l] += f(x[l], y[l]);
+            acc[l] += f64::from(f(x[l], y[l]));
         }
     }
-    acc.iter().map(|&a| f64::from(a)).sum::<f64>() + tail
+    acc.iter().sum::<f64>() + tail
 }
 
 /// `out[b, c, s] = f(c, x[b, c, s])` (and a second input), parallel over `(b, c)` rows.

@@ -1,5 +1,6 @@
 use burn::nn::Linear;
 use burn::prelude::*;
+use multiversion::multiversion;
 use nalgebra::{DMatrix, DMatrixView};
 use rayon::prelude::*;
 
@@ -53,7 +54,13 @@ pub fn mlp_gelu_host(x: Tensor<3>, fc1: &Linear, fc2: &Linear) -> Tensor<3> {
     Tensor::<2>::from_data(TensorData::new(out, [b * l, d]), &device).reshape([b, l, d])
 }
 
-/// `v ← GELU(v + bias)` over one token's hidden vector (a plain slice loop, so it vectorises).
+/// `v ← GELU(v + bias)` over one token's hidden vector (a plain slice loop, so it vectorises),
+/// compiled for AVX-512 and AVX2 besides the baseline, picked at run time.
+#[multiversion(targets(
+    "x86_64+avx512f+avx512bw+avx512dq+avx512vl+avx2+fma",
+    "x86_64+avx2+fma",
+    "aarch64+neon"
+))]
 fn gelu_bias_in_place(v: &mut [f32], bias: &[f32]) {
     for (v, b) in v.iter_mut().zip(bias) {
         *v = gelu(*v + b);

@@ -5,6 +5,7 @@ mod conv2d;
 #[cfg(feature = "flex")]
 pub mod flex_autodiff;
 mod grouping;
+mod host_attention;
 mod host_mlp;
 mod knn;
 mod leaky_relu;
@@ -17,6 +18,7 @@ pub use grouping::{
     flat_batch_index, gather_columns, gather_rows, group_softmax_sum, group_softmax_sum_composed,
     neighbour_softmax_sum, scatter_max_columns, scatter_sum_columns,
 };
+pub use host_attention::attention_host;
 pub use host_mlp::mlp_gelu_host;
 pub use knn::{knn_indices, nearest_indices, square_distance};
 pub use leaky_relu::leaky_relu;

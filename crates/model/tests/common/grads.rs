@@ -17,7 +17,8 @@ pub const GRAD_REL_TOL: f32 = 1e-3;
 /// Gradients that are sums over whole images or point clouds through a train-mode BatchNorm
 /// backward (the first image conv and BN, the fused 128-channel convs of the fine stage): the
 /// fixture's own 1- vs 2-thread spread reaches 5e-3 of their max there (README §9: first BN
-/// 5.1e-3, img_fuse 2.1e-3, node_fuse 6.2e-4), so they get README's 2e-2. The point head's
+/// 5.1e-3, img_fuse 2.1e-3, node_fuse 6.2e-4), so they get README's 2e-2 (ours on the first
+/// BN weight: 9.9e-3 with the host batch norm's f64 sums, 7.2e-3 with Burn's). The point head's
 /// first shortcut conv (a sum over 2 × 40960 points, measured 1.1e-3 here) is the same kind of
 /// reduction; README never measured the fine gradients in float64.
 pub const GRAD_REL_TOL_LOOSE: f32 = 2e-2;
