@@ -1,15 +1,20 @@
-//! Hand-written backward passes for flex under autodiff, where Burn's generic ones are slow.
+//! Hand-written backward passes for flex under autodiff, where Burn's generic ones are slow,
+//! and the fused host forward passes they pair with.
 //!
 //! Burn differentiates a convolution's weight through a convolution whose "kernel" is the whole
 //! output map (225 of the 300 ms of one 64-channel 160 × 512 conv forward + backward on flex),
-//! and batch norm through swapped-and-reshaped copies and ~15 full-size passes. The ops here
-//! keep Burn's forward kernels and replace only those backward passes:
-//! - [`conv2d`]: weight gradient as im2col (a strided view) times a GEMM, per sample;
+//! batch norm through swapped-and-reshaped copies and ~15 full-size passes, and a scattered
+//! softmax through a dozen full-size gathers, scatters and elementwise ops. Here:
+//! - [`conv2d`]: Burn's forward and input gradient; the weight gradient as a host im2col times
+//!   one GEMM per sample;
 //! - [`batch_norm_train`]: statistics, normalisation and the three gradients as host loops
-//!   (two passes forward, two backward).
+//!   (two passes forward, two backward, f64 sums);
+//! - [`group_softmax_sum`] / [`neighbour_softmax_sum`]: the softmax over a group's members (or
+//!   the K neighbours) and its weighted sum as one op, two passes forward, one backward; these
+//!   two also serve flex inference.
 //!
-//! They apply only to tensors on a flex autodiff device without gradient checkpointing
-//! ([`is_flex_autodiff`]); callers keep Burn's path for every other device.
+//! The autodiff ops apply only to tensors on a flex autodiff device without gradient
+//! checkpointing ([`is_flex_autodiff`]); callers keep Burn's path for every other device.
 
 use burn::prelude::*;
 use burn::tensor::module::BatchNormTrainOutput;
@@ -386,10 +391,9 @@ pub fn batch_norm_train<const D: usize>(
     let bc = contiguous(beta.primitive());
     let (gs, bs) = (host_f32(&gc), host_f32(&bc));
     let out = map_rows(dims, |ch, r, dst| {
-        let scale = gs[ch] * inv_std[ch];
-        let shift = bs[ch] - mean_f[ch] * scale;
+        let (scale, m, beta) = (gs[ch] * inv_std[ch], mean_f[ch], bs[ch]);
         for (d, &v) in dst.iter_mut().zip(&xs[r * s..(r + 1) * s]) {
-            *d = v * scale + shift;
+            *d = (v - m) * scale + beta;
         }
     });
     let out = flex_from_vec(out, shape.to_vec());
@@ -891,6 +895,19 @@ mod tests {
                 assert!(rel_diff(a.grad(&g_ours).unwrap(), a.grad(&g_ref).unwrap()) < REL_TOL);
                 assert!(rel_diff(u.grad(&g_ours).unwrap(), u.grad(&g_ref).unwrap()) < REL_TOL);
             }
+        }
+    }
+
+    #[test]
+    fn a_nan_logit_poisons_its_group_as_in_the_composition() {
+        for device in [Device::flex(), Device::flex().autodiff()] {
+            let a = Tensor::<3>::from_floats([[[0.0, f32::NAN, 1.0, 2.0]]], &device);
+            let u = Tensor::<3>::ones([1, 1, 4], &device);
+            let idx = Tensor::<2, Int>::from_ints([[0, 0, 1, 1]], &device);
+            let res = group_softmax_sum(&a, &u, &idx, 2).expect("flex path");
+            let v = res.into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+            assert!(v[0].is_nan(), "group 0 holds the NaN: {v:?}");
+            assert!((v[1] - 1.0).abs() < 1e-6, "group 1 is a proper average of ones: {v:?}");
         }
     }
 }

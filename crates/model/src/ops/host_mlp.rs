@@ -86,12 +86,13 @@ fn erf(x: f32) -> f32 {
 }
 
 /// `e^x` for x ≤ 0 (clamped below at −87, where it is below f32's normal range): 2^n · p(r)
-/// with a degree-6 polynomial on |r| ≤ ln2/2 (relative error ~2e-7).
+/// with a degree-6 polynomial on |r| ≤ ln2/2 (relative error ~2e-7). NaN stays NaN.
 #[inline(always)]
 pub(crate) fn exp_non_positive(x: f32) -> f32 {
     const LN2_HI: f32 = 0.693_145_75;
     const LN2_LO: f32 = 1.428_606_8e-6;
-    let x = x.max(-87.0);
+    // a select, not `f32::max`, which would turn NaN into the clamp value
+    let x = if x < -87.0 { -87.0 } else { x };
     // round to nearest by the 1.5·2^23 trick: `f32::round` is a libm call without SSE4.1
     const ROUND: f32 = 12_582_912.0;
     let n = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
@@ -128,6 +129,8 @@ mod tests {
             worst_exp = worst_exp.max(rel);
         }
         assert!(worst_erf < ERF_TOLERANCE, "erf error {worst_erf:e}");
+        assert!(exp_non_positive(f32::NAN).is_nan(), "NaN must not be clamped away");
+        assert_eq!(exp_non_positive(f32::NEG_INFINITY), exp_non_positive(-87.0));
         assert!(worst_exp < EXP_RELATIVE_TOLERANCE, "exp relative error {worst_exp:e}");
     }
 
