@@ -4,8 +4,9 @@
 //! thread only waiting on them. The serial parts of a step (autodiff bookkeeping, small ops)
 //! then run on a third thread while idle workers spin in `sched_yield`, and on two cores the
 //! three compete: 225 k involuntary context switches in a 22 s benchmark run. With the main
-//! thread as worker 0 the serial work runs where a worker would, and the coarse training step
-//! at B = 2 went from 7.9 to 6.1 s. Each binary calls [`main_thread_joins_pool`] first thing in
+//! thread as worker 0 the serial work runs where a worker would (270 switches), and the coarse
+//! training step at B = 2 went from 9.0–9.2 to 7.9–8.0 s in interleaved runs. Each binary calls
+//! [`main_thread_joins_pool`] first thing in
 //! `main` (the pool size stays rayon's: `RAYON_NUM_THREADS`, else one per core).
 
 /// Builds rayon's global pool with the calling thread as its worker 0.

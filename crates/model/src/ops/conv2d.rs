@@ -4,8 +4,8 @@ use burn::nn::conv::Conv2d;
 use burn::prelude::*;
 
 /// `conv.forward(x)`, with the faster weight gradient of
-/// [`flex_autodiff::conv2d`](super::flex_autodiff::conv2d) when training on flex (stride 1,
-/// explicit padding, with bias: the reference's convolutions).
+/// [`flex_autodiff::conv2d`](super::flex_autodiff::conv2d) when training on flex (ungrouped,
+/// undilated, explicit padding, with bias: every convolution of the reference's image side).
 ///
 /// # Shapes
 /// - `x`: `[B, Cin, H, W]`
