@@ -6,8 +6,8 @@
 //! three compete: 225 k involuntary context switches in a 22 s benchmark run. With the main
 //! thread as worker 0 the serial work runs where a worker would (270 switches), and the coarse
 //! training step at B = 2 went from 9.0–9.2 to 7.9–8.0 s in interleaved runs. Each binary calls
-//! [`main_thread_joins_pool`] first thing in
-//! `main` (the pool size stays rayon's: `RAYON_NUM_THREADS`, else one per core).
+//! [`main_thread_joins_pool`] first thing in `main` (the pool size stays rayon's:
+//! `RAYON_NUM_THREADS`, else one per core).
 
 /// Builds rayon's global pool with the calling thread as its worker 0.
 ///
