@@ -77,6 +77,24 @@ fn flex_from_vec(values: Vec<f32>, shape: Vec<usize>) -> FlexTensor {
     FlexTensor::from_data(TensorData::new(values, shape))
 }
 
+/// The two inputs of a fused flex op as contiguous host tensors, with their autodiff handles
+/// when they are on flex autodiff; `None` when they are on any other device.
+fn fused_inputs<const D: usize>(
+    a: &Tensor<D>,
+    b: &Tensor<D>,
+) -> Option<(FlexTensor, FlexTensor, Option<(AdTensor, AdTensor)>)> {
+    let device = a.device();
+    if matches!(device.as_dispatch(), DispatchDevice::Flex(_)) {
+        return Some((contiguous(&flex(a.clone())), contiguous(&flex(b.clone())), None));
+    }
+    if !is_flex_autodiff(&device) {
+        return None;
+    }
+    let (a, b) = (into_ad(a.clone()), into_ad(b.clone()));
+    let (ac, bc) = (contiguous(a.primitive()), contiguous(b.primitive()));
+    Some((ac, bc, Some((a, b))))
+}
+
 // ---------------------------------------------------------------------------------------------
 // conv2d
 
@@ -108,7 +126,8 @@ impl Backward<Flex, 3> for Conv2dBackward {
             grads.register::<Flex>(node.id, gx);
         }
         if let Some(node) = node_weight {
-            let weight_dims = inner::<4>(weight).dims();
+            let weight_dims: [usize; 4] =
+                weight.layout().shape().to_vec().try_into().expect("4-d conv weight");
             let gw = conv2d_weight_grad(&x, grad_t.clone(), weight_dims, &options);
             grads.register::<Flex>(node.id, flex(gw));
         }
@@ -470,12 +489,13 @@ fn group_softmax_forward(
 #[derive(Debug)]
 struct GroupSoftmaxBackward;
 
-/// a, u (contiguous), the indices, the per-group res / max / 1/Σ, `[B, C, N]` and G.
+/// a, u (contiguous), the indices, the output (per-group res), per-group max and 1/Σ,
+/// `[B, C, N]` and G.
 type GroupSoftmaxState = (
     FlexTensor,
     FlexTensor,
     Arc<Vec<usize>>,
-    Arc<Vec<f32>>,
+    FlexTensor,
     Arc<Vec<f32>>,
     Arc<Vec<f32>>,
     [usize; 3],
@@ -490,7 +510,7 @@ impl Backward<Flex, 2> for GroupSoftmaxBackward {
         let grad = contiguous(&grads.consume::<Flex>(&ops.node));
         let (a, u, idx, res, max, inv_sum, dims, g) = ops.state;
         let [b, c, n] = dims;
-        let (a, u, dres) = (host_f32(&a), host_f32(&u), host_f32(&grad));
+        let (a, u, dres, res) = (host_f32(&a), host_f32(&u), host_f32(&grad), host_f32(&res));
         // w = e^(a − max)/Σ; du = w·dres[g]; da = w·dres[g]·(u − res[g])
         let mut da = vec![0f32; b * c * n];
         let mut du = vec![0f32; b * c * n];
@@ -556,27 +576,16 @@ pub fn group_softmax_sum(
     idx: &Tensor<2, Int>,
     num_groups: usize,
 ) -> Option<Tensor<3>> {
-    let device = attn.device();
     let dims = attn.dims();
     assert_eq!(values.dims(), dims, "group_softmax_sum: attn and values shapes differ");
     assert_eq!(idx.dims(), [dims[0], dims[2]], "group_softmax_sum: idx must be [B, N]");
-    let out_shape = vec![dims[0], dims[1], num_groups];
-    if matches!(device.as_dispatch(), DispatchDevice::Flex(_)) {
-        let a = contiguous(&flex(attn.clone()));
-        let u = contiguous(&flex(values.clone()));
-        let idx = host_indices(idx, num_groups);
-        let rows = group_softmax_forward(host_f32(&a), host_f32(&u), &idx, dims, num_groups);
-        return Some(inner(flex_from_vec(rows.res, out_shape)));
-    }
-    if !is_flex_autodiff(&device) {
-        return None;
-    }
-    let (a, u) = (into_ad(attn.clone()), into_ad(values.clone()));
+    let (ac, uc, tracked) = fused_inputs(attn, values)?;
     let idx = host_indices(idx, num_groups);
-    let (ac, uc) = (contiguous(a.primitive()), contiguous(u.primitive()));
     let rows = group_softmax_forward(host_f32(&ac), host_f32(&uc), &idx, dims, num_groups);
-    let res = Arc::new(rows.res);
-    let out = flex_from_vec(res.as_ref().clone(), out_shape);
+    let out = flex_from_vec(rows.res, vec![dims[0], dims[1], num_groups]);
+    let Some((a, u)) = tracked else {
+        return Some(inner(out));
+    };
     let out = match GroupSoftmaxBackward
         .prepare::<NoCheckpointing>([a.node(), u.node()])
         .compute_bound()
@@ -587,7 +596,7 @@ pub fn group_softmax_sum(
                 ac,
                 uc,
                 Arc::new(idx),
-                res,
+                out.clone(),
                 Arc::new(rows.max),
                 Arc::new(rows.inv_sum),
                 dims,
@@ -643,16 +652,16 @@ fn neighbour_softmax_forward(a: &[f32], u: &[f32], k: usize, c: usize) -> [Vec<f
 struct NeighbourSoftmaxBackward;
 
 impl Backward<Flex, 2> for NeighbourSoftmaxBackward {
-    /// a, u (contiguous), res / max / 1/Σ per (b, n, c), the input shape.
-    type State = (FlexTensor, FlexTensor, Arc<[Vec<f32>; 3]>, [usize; 4]);
+    /// a, u (contiguous), the output (res), max and 1/Σ per (b, n, c), the input shape.
+    type State = (FlexTensor, FlexTensor, FlexTensor, Arc<[Vec<f32>; 2]>, [usize; 4]);
 
     fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
         let [node_a, node_u] = ops.parents;
         let grad = contiguous(&grads.consume::<Flex>(&ops.node));
-        let (a, u, stats, dims) = ops.state;
+        let (a, u, res, stats, dims) = ops.state;
         let [_, _, k, c] = dims;
-        let (a, u, dres) = (host_f32(&a), host_f32(&u), host_f32(&grad));
-        let [res, max, inv_sum] = stats.as_ref();
+        let (a, u, dres, res) = (host_f32(&a), host_f32(&u), host_f32(&grad), host_f32(&res));
+        let [max, inv_sum] = stats.as_ref();
         let mut da = vec![0f32; a.len()];
         let mut du = vec![0f32; a.len()];
         // w = e^(a − max)/Σ; du = w·dres; da = w·dres·(u − res)
@@ -697,33 +706,26 @@ impl Backward<Flex, 2> for NeighbourSoftmaxBackward {
 /// - `attn`, `values`: `[B, N, K, C]`
 /// - output: `[B, N, C]`
 pub fn neighbour_softmax_sum(attn: &Tensor<4>, values: &Tensor<4>) -> Option<Tensor<3>> {
-    let device = attn.device();
     let dims = attn.dims();
     assert_eq!(values.dims(), dims, "neighbour_softmax_sum: attn and values shapes differ");
     let [b, n, k, c] = dims;
     if k == 0 {
         return None;
     }
-    let out_shape = vec![b, n, c];
-    if matches!(device.as_dispatch(), DispatchDevice::Flex(_)) {
-        let a = contiguous(&flex(attn.clone()));
-        let u = contiguous(&flex(values.clone()));
-        let [res, _, _] = neighbour_softmax_forward(host_f32(&a), host_f32(&u), k, c);
-        return Some(inner(flex_from_vec(res, out_shape)));
-    }
-    if !is_flex_autodiff(&device) {
-        return None;
-    }
-    let (a, u) = (into_ad(attn.clone()), into_ad(values.clone()));
-    let (ac, uc) = (contiguous(a.primitive()), contiguous(u.primitive()));
-    let stats = neighbour_softmax_forward(host_f32(&ac), host_f32(&uc), k, c);
-    let out = flex_from_vec(stats[0].clone(), out_shape);
+    let (ac, uc, tracked) = fused_inputs(attn, values)?;
+    let [res, max, inv_sum] = neighbour_softmax_forward(host_f32(&ac), host_f32(&uc), k, c);
+    let out = flex_from_vec(res, vec![b, n, c]);
+    let Some((a, u)) = tracked else {
+        return Some(inner(out));
+    };
     let out = match NeighbourSoftmaxBackward
         .prepare::<NoCheckpointing>([a.node(), u.node()])
         .compute_bound()
         .stateful()
     {
-        OpsKind::Tracked(prep) => prep.finish((ac, uc, Arc::new(stats), dims), out),
+        OpsKind::Tracked(prep) => {
+            prep.finish((ac, uc, out.clone(), Arc::new([max, inv_sum]), dims), out)
+        }
         OpsKind::UnTracked(prep) => prep.finish(out),
     };
     Some(from_ad(out))
