@@ -8,11 +8,25 @@
 //! training step at B = 2 went from 9.0–9.2 to 7.9–8.0 s in interleaved runs. Each binary calls
 //! [`main_thread_joins_pool`] first thing in `main` (the pool size stays rayon's:
 //! `RAYON_NUM_THREADS`, else one per core).
+//!
+//! With a single worker the main thread stays out of the pool: it blocks on the training data
+//! loader, whose rayon jobs would then have no worker left to run them (a deadlock).
 
-/// Builds rayon's global pool with the calling thread as its worker 0.
+/// Builds rayon's global pool with the calling thread as its worker 0 (when the pool has two
+/// or more workers).
 ///
 /// # Errors
 /// If the global pool was already built (something used rayon before this call).
 pub fn main_thread_joins_pool() -> Result<(), rayon::ThreadPoolBuildError> {
-    rayon::ThreadPoolBuilder::new().use_current_thread().build_global()
+    let builder = rayon::ThreadPoolBuilder::new();
+    if pool_size() >= 2 { builder.use_current_thread() } else { builder }.build_global()
+}
+
+/// rayon's pool size: `RAYON_NUM_THREADS` when it is a positive number, else one per core.
+fn pool_size() -> usize {
+    std::env::var("RAYON_NUM_THREADS")
+        .ok()
+        .and_then(|v| v.parse::<usize>().ok())
+        .filter(|&n| n > 0)
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
 }
