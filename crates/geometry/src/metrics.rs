@@ -207,17 +207,17 @@ pub struct InlierStats {
     pub feature_match_recall: f64,
 }
 
-/// The metrics of an evaluation run over many pairs.
+/// Pose statistics of one pose estimate per pair (a method, or a baseline such as the no-motion
+/// pose): the registration recall, the paper's RTE / RRE over the successes, and medians over
+/// all pairs.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct RegistrationSummary {
-    /// Number of pairs evaluated.
+pub struct PoseSummary {
+    /// Number of pairs.
     pub n_pairs: usize,
     /// Number of successful registrations ([`is_success`]).
     pub n_success: usize,
-    /// Number of pairs for which the solver returned no pose.
+    /// Number of pairs without a pose.
     pub n_no_pose: usize,
-    /// IR and FMR at each τ_d, in the order of [`MetricThresholds::tau_d_px`].
-    pub inliers: Vec<InlierStats>,
     /// Registration recall `n_success / n_pairs`.
     pub registration_recall: f64,
     /// RTE (m) over the successful pairs only, as the reference prints it; `None` (JSON `null`)
@@ -227,6 +227,63 @@ pub struct RegistrationSummary {
     pub rre_deg: Option<MeanStd>,
     /// Geodesic RRE (°) over the successful pairs only; `None` without a success.
     pub rre_geodesic_deg: Option<MeanStd>,
+    /// Median RTE (m) over **all** pairs, a pair without a pose counting as infinitely far:
+    /// unlike the success-only statistics it shows how far off a failing method is. `None`
+    /// when the median falls on pairs without a pose.
+    pub median_rte_m: Option<f64>,
+    /// Median Euler-sum RRE (°) over all pairs, as [`PoseSummary::median_rte_m`].
+    pub median_rre_deg: Option<f64>,
+}
+
+impl PoseSummary {
+    /// Aggregates one pose estimate per pair (`None`: no pose).
+    ///
+    /// # Errors
+    ///
+    /// [`GeometryError::InvalidMetricInput`] for zero pairs or invalid thresholds.
+    pub fn from_errors(
+        errors: &[Option<PoseErrors>],
+        thresholds: &MetricThresholds,
+    ) -> Result<Self, GeometryError> {
+        thresholds.validate()?;
+        if errors.is_empty() {
+            return Err(GeometryError::InvalidMetricInput("no pairs to summarise".into()));
+        }
+        let successes: Vec<&PoseErrors> =
+            errors.iter().flatten().filter(|e| is_success(e, thresholds)).collect();
+        let stat = |f: fn(&PoseErrors) -> f64| {
+            MeanStd::of(&successes.iter().map(|e| f(e)).collect::<Vec<_>>())
+        };
+        // NaN errors (never a success) sort with the missing poses, as infinitely far.
+        let all_median = |f: fn(&PoseErrors) -> f64| {
+            let values: Vec<f64> = errors
+                .iter()
+                .map(|e| e.as_ref().map(f).filter(|v| !v.is_nan()).unwrap_or(f64::INFINITY))
+                .collect();
+            crate::pnp::problems::median(&values).filter(|m| m.is_finite())
+        };
+        Ok(Self {
+            n_pairs: errors.len(),
+            n_success: successes.len(),
+            n_no_pose: errors.iter().filter(|e| e.is_none()).count(),
+            registration_recall: successes.len() as f64 / errors.len() as f64,
+            rte_m: stat(|e| e.rte_m),
+            rre_deg: stat(|e| e.rre_deg),
+            rre_geodesic_deg: stat(|e| e.rre_geodesic_deg),
+            median_rte_m: all_median(|e| e.rte_m),
+            median_rre_deg: all_median(|e| e.rre_deg),
+        })
+    }
+}
+
+/// The metrics of an evaluation run over many pairs.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RegistrationSummary {
+    /// RR, RTE and RRE (flattened into this object's JSON).
+    #[serde(flatten)]
+    pub pose: PoseSummary,
+    /// IR and FMR at each τ_d, in the order of [`MetricThresholds::tau_d_px`].
+    pub inliers: Vec<InlierStats>,
     /// The thresholds used.
     pub thresholds: MetricThresholds,
 }
@@ -243,10 +300,8 @@ impl RegistrationSummary {
         pairs: &[PairRecord],
         thresholds: &MetricThresholds,
     ) -> Result<Self, GeometryError> {
-        thresholds.validate()?;
-        if pairs.is_empty() {
-            return Err(GeometryError::InvalidMetricInput("no pairs to summarise".into()));
-        }
+        let errors: Vec<Option<PoseErrors>> = pairs.iter().map(|p| p.errors).collect();
+        let pose = PoseSummary::from_errors(&errors, thresholds)?;
         let n_d = thresholds.tau_d_px.len();
         for (i, pair) in pairs.iter().enumerate() {
             if pair.inlier_ratios.len() != n_d {
@@ -277,27 +332,7 @@ impl RegistrationSummary {
                 }
             })
             .collect();
-
-        let successes: Vec<&PoseErrors> = pairs
-            .iter()
-            .filter_map(|p| p.errors.as_ref())
-            .filter(|e| is_success(e, thresholds))
-            .collect();
-        let stat = |f: fn(&PoseErrors) -> f64| {
-            MeanStd::of(&successes.iter().map(|e| f(e)).collect::<Vec<_>>())
-        };
-
-        Ok(Self {
-            n_pairs: pairs.len(),
-            n_success: successes.len(),
-            n_no_pose: pairs.iter().filter(|p| p.errors.is_none()).count(),
-            inliers,
-            registration_recall: successes.len() as f64 / n,
-            rte_m: stat(|e| e.rte_m),
-            rre_deg: stat(|e| e.rre_deg),
-            rre_geodesic_deg: stat(|e| e.rre_geodesic_deg),
-            thresholds: thresholds.clone(),
-        })
+        Ok(Self { pose, inliers, thresholds: thresholds.clone() })
     }
 }
 
@@ -483,8 +518,8 @@ mod tests {
             record([0.2, 0.2, 0.2], Some((5.0, 1.0, 1.0))),
         ];
         let s = RegistrationSummary::from_pairs(&pairs, &MetricThresholds::default()).unwrap();
-        assert_eq!((s.n_pairs, s.n_success, s.n_no_pose), (4, 3, 0));
-        assert!(close(s.registration_recall, 0.75, STAT_TOL));
+        assert_eq!((s.pose.n_pairs, s.pose.n_success, s.pose.n_no_pose), (4, 3, 0));
+        assert!(close(s.pose.registration_recall, 0.75, STAT_TOL));
         // Mean IR: 0.6/4, 1.05/4, 2.2/4. FMR (IR > 0.2, so 0.2 itself does not count): 1/4, 2/4, 3/4.
         let expected = [(1.0, 0.15, 0.25), (2.0, 0.2625, 0.5), (3.0, 0.55, 0.75)];
         assert_eq!(s.inliers.len(), 3);
@@ -494,22 +529,38 @@ mod tests {
             assert!(close(got.feature_match_recall, fmr, STAT_TOL), "{got:?}");
         }
         // Successes only, population std: RTE {1, 2, 4} → 7/3 ± √14/3 (ddof 1 would be √(7/3)).
-        let rte = s.rte_m.unwrap();
+        let rte = s.pose.rte_m.unwrap();
         assert!(
             close(rte.mean, 7.0 / 3.0, STAT_TOL) && close(rte.std, 14.0_f64.sqrt() / 3.0, STAT_TOL),
             "{rte:?}"
         );
-        let rre = s.rre_deg.unwrap();
+        let rre = s.pose.rre_deg.unwrap();
         assert!(
             close(rre.mean, 5.0, STAT_TOL) && close(rre.std, (26.0_f64 / 3.0).sqrt(), STAT_TOL),
             "{rre:?}"
         );
-        let geo = s.rre_geodesic_deg.unwrap();
+        let geo = s.pose.rre_geodesic_deg.unwrap();
         assert!(
             close(geo.mean, 3.5, STAT_TOL) && close(geo.std, 3.5_f64.sqrt(), STAT_TOL),
             "{geo:?}"
         );
         assert_eq!(s.thresholds, MetricThresholds::default());
+        // Medians over all four pairs, the failure included: RTE {1, 2, 4, 5}, RRE {1, 2, 4, 9}.
+        assert_eq!((s.pose.median_rte_m, s.pose.median_rre_deg), (Some(3.0), Some(3.0)));
+    }
+
+    #[test]
+    fn medians_count_missing_poses_as_infinitely_far() {
+        let e = |rte_m, rre_deg| Some(PoseErrors { rte_m, rre_deg, rre_geodesic_deg: rre_deg });
+        let t = MetricThresholds::default();
+        let s = PoseSummary::from_errors(&[None, e(1.0, 20.0), e(8.0, 2.0)], &t).unwrap();
+        assert_eq!((s.n_success, s.n_no_pose), (0, 1));
+        assert_eq!((s.median_rte_m, s.median_rre_deg), (Some(8.0), Some(20.0)));
+        // A NaN error is as far as a missing pose; with two of four the median is not finite.
+        let s = PoseSummary::from_errors(&[None, e(f64::NAN, 1.0), e(1.0, 1.0), e(2.0, 1.0)], &t)
+            .unwrap();
+        assert_eq!((s.n_success, s.median_rte_m, s.median_rre_deg), (2, None, Some(1.0)));
+        assert!(PoseSummary::from_errors(&[], &t).is_err());
     }
 
     #[test]
@@ -517,8 +568,8 @@ mod tests {
         let pairs =
             [record([0.5, 0.6, 0.7], None), record([0.0, 0.0, 0.1], Some((12.0, 3.0, 3.0)))];
         let s = RegistrationSummary::from_pairs(&pairs, &MetricThresholds::default()).unwrap();
-        assert_eq!((s.n_pairs, s.n_success, s.n_no_pose), (2, 0, 1));
-        assert_eq!(s.registration_recall, 0.0);
+        assert_eq!((s.pose.n_pairs, s.pose.n_success, s.pose.n_no_pose), (2, 0, 1));
+        assert_eq!(s.pose.registration_recall, 0.0);
         assert!(close(s.inliers[0].mean_inlier_ratio, 0.25, STAT_TOL));
         assert_eq!(s.inliers[0].feature_match_recall, 0.5);
         let v = serde_json::to_value(&s).unwrap();
@@ -528,7 +579,7 @@ mod tests {
         let text = serde_json::to_string(&s).unwrap();
         assert!(!text.contains("NaN") && !text.contains("nan"), "{text}");
         let back: RegistrationSummary = serde_json::from_str(&text).unwrap();
-        assert_eq!((back.n_pairs, back.rte_m, back.rre_deg), (2, None, None));
+        assert_eq!((back.pose.n_pairs, back.pose.rte_m, back.pose.rre_deg), (2, None, None));
         // serde_json's default float parser may be 1 ulp off.
         assert!(close(back.inliers[2].mean_inlier_ratio, s.inliers[2].mean_inlier_ratio, 1e-15));
     }

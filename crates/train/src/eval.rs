@@ -1,6 +1,7 @@
 //! The test protocol (spec §5): per pair, the test-time correspondences, the pose from the
 //! geometry crate's solver, IR at each τ_d, RTE / RRE and success; then the paper's tables
-//! (Table 1 IR/FMR, Table 2 RR and RTE/RRE over successes, Table 3 time and memory),
+//! (Table 1 IR/FMR, Table 2 RR and RTE/RRE over successes, with the no-motion and oracle
+//! baselines of [`crate::baselines`] on the same pairs, Table 3 time and memory),
 //! `summary.json`, `pairs.csv` and curve PNGs.
 
 use std::fmt::Write as _;
@@ -12,8 +13,8 @@ use cfi2p_data::kitti::Split;
 use cfi2p_geometry::Rigid3;
 use cfi2p_geometry::frames::{Camera, Perturbed};
 use cfi2p_geometry::metrics::{
-    MetricThresholds, PairRecord, PoseErrors, RegistrationSummary, inlier_ratio, is_success,
-    pose_errors,
+    MetricThresholds, PairRecord, PoseErrors, PoseSummary, RegistrationSummary, inlier_ratio,
+    is_success, pose_errors,
 };
 use cfi2p_geometry::pnp::RansacParams;
 use cfi2p_geometry::pnp::ransac::solve_pnp_ransac_f32;
@@ -21,6 +22,7 @@ use cfi2p_model::Backend;
 use cfi2p_model::fine::{CountRule, FineI2P, FineI2PConfig};
 use serde::{Deserialize, Serialize};
 
+use crate::baselines::{self, PerturbationSize};
 use crate::checkpoint;
 use crate::config::ExperimentConfig;
 use crate::error::{Result, TrainError};
@@ -46,6 +48,13 @@ pub struct PairResult {
     pub pnp_inliers: usize,
     /// RTE < τ_t and RRE < τ_r.
     pub success: bool,
+    /// The pair's perturbation.
+    pub perturbation: PerturbationSize,
+    /// Errors of the no-motion pose.
+    pub no_motion: PoseErrors,
+    /// Errors of the oracle (GT correspondences, as many as the model's), `None` when it has no
+    /// pose.
+    pub oracle: Option<PoseErrors>,
     /// Loading and preprocessing, ms.
     pub data_ms: f64,
     /// Network forward and extraction, ms.
@@ -67,11 +76,22 @@ pub struct Timing {
     pub registration_ms: f64,
 }
 
+/// The baseline rows of Table 2 ([`crate::baselines`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Baselines {
+    /// The identity pose.
+    pub no_motion: PoseSummary,
+    /// PnP on ground-truth correspondences.
+    pub oracle: PoseSummary,
+}
+
 /// `summary.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct EvalSummary {
     /// The paper's metrics.
     pub metrics: RegistrationSummary,
+    /// The no-motion and oracle rows on the same pairs.
+    pub baselines: Baselines,
     /// Time per pair.
     pub timing: Timing,
     /// Peak resident memory of the process (VmHWM), MiB; `None` where `/proc` is absent.
@@ -133,6 +153,9 @@ pub fn load_fine(
     }
 }
 
+/// Salt of the oracle's point draws (apart from the model's sampling seeds).
+const ORACLE_SALT: u64 = 0x0ac1e;
+
 /// Evaluates one pair with an evaluation-mode model.
 fn evaluate_pair(
     model: &FineI2P,
@@ -185,6 +208,9 @@ fn evaluate_pair(
         Err(e) => (None, Some(e.to_string()), 0),
     };
     let success = errors.as_ref().is_some_and(|e| is_success(e, thresholds));
+    let oracle_seed =
+        cfi2p_data::dataset::sample_seed(config.train.seed ^ ORACLE_SALT, None, index);
+    let oracle = baselines::oracle(&sample, ex.pts3d.len(), ransac, oracle_seed).ok();
     let id = &sample.id;
     Ok(PairResult {
         index,
@@ -195,6 +221,9 @@ fn evaluate_pair(
         pnp_error,
         pnp_inliers,
         success,
+        perturbation: PerturbationSize::of(&sample),
+        no_motion: baselines::no_motion(&sample.gt_pose),
+        oracle,
         data_ms,
         network_ms,
         pnp_ms,
@@ -213,25 +242,62 @@ pub fn evaluate(
     let dataset = open_split(config, split)?;
     let n =
         dataset.len().min(options.max_pairs.or(config.evaluation.max_pairs).unwrap_or(usize::MAX));
-    if n == 0 {
-        return Err(TrainError::Other(format!("the {split:?} split is empty")));
-    }
     let mut ransac = config.evaluation.ransac();
     if let Some(method) = options.pnp {
         ransac.method = method;
     }
+    let run =
+        EvalRun { dataset: &dataset, n, ransac, backend: options.backend, quiet: options.quiet };
+    let (mut summary, pairs) = evaluate_model(&model, config, &run, &device)?;
+    summary.checkpoint = options.checkpoint.clone();
+    write_outputs(&options.out_dir, &summary, &pairs, &config.evaluation.thresholds)?;
+    if !options.quiet {
+        println!("{}", tables(&summary));
+    }
+    Ok((summary, pairs))
+}
+
+/// What [`evaluate_model`] runs on.
+#[derive(Debug)]
+pub struct EvalRun<'a> {
+    /// The split.
+    pub dataset: &'a cfi2p_data::dataset::Dataset,
+    /// Its first `n` pairs.
+    pub n: usize,
+    /// The solver's settings.
+    pub ransac: RansacParams,
+    /// The backend `device` belongs to (for the summary).
+    pub backend: Backend,
+    /// Print nothing.
+    pub quiet: bool,
+}
+
+/// The test protocol on the first `run.n` pairs of `run.dataset` with an evaluation-mode model:
+/// the summary (its `checkpoint` unset) and the pairs, no files written.
+pub fn evaluate_model(
+    model: &FineI2P,
+    config: &ExperimentConfig,
+    run: &EvalRun<'_>,
+    device: &Device,
+) -> Result<(EvalSummary, Vec<PairResult>)> {
+    let n = run.n;
+    if n == 0 {
+        return Err(TrainError::Other(
+            "no pairs to evaluate (empty split or max_pairs = 0)".into(),
+        ));
+    }
     let mut pairs = Vec::with_capacity(n);
     for index in 0..n {
         let pair = evaluate_pair(
-            &model,
+            model,
             config,
-            &dataset,
+            run.dataset,
             index,
-            &device,
-            &ransac,
+            device,
+            &run.ransac,
             config.evaluation.count_rule,
         )?;
-        if !options.quiet {
+        if !run.quiet {
             println!(
                 "pair {index}/{n} {}: {} corr, IR@{} {:.3}, {}",
                 pair.id,
@@ -247,11 +313,12 @@ pub fn evaluate(
         }
         pairs.push(pair);
     }
+    let thresholds = &config.evaluation.thresholds;
     let records: Vec<PairRecord> = pairs
         .iter()
         .map(|p| PairRecord { inlier_ratios: p.inlier_ratios.clone(), errors: p.errors })
         .collect();
-    let metrics = RegistrationSummary::from_pairs(&records, &config.evaluation.thresholds)
+    let metrics = RegistrationSummary::from_pairs(&records, thresholds)
         .map_err(|e| TrainError::Other(e.to_string()))?;
     let mean = |f: fn(&PairResult) -> f64| pairs.iter().map(f).sum::<f64>() / n as f64;
     let timing = Timing {
@@ -260,19 +327,24 @@ pub fn evaluate(
         pnp_ms: mean(|p| p.pnp_ms),
         registration_ms: mean(|p| p.network_ms + p.pnp_ms),
     };
+    let pose_summary = |f: fn(&PairResult) -> Option<PoseErrors>| {
+        PoseSummary::from_errors(&pairs.iter().map(f).collect::<Vec<_>>(), thresholds)
+            .map_err(|e| TrainError::Other(e.to_string()))
+    };
+    let baselines = Baselines {
+        no_motion: pose_summary(|p| Some(p.no_motion))?,
+        oracle: pose_summary(|p| p.oracle)?,
+    };
     let summary = EvalSummary {
         metrics,
+        baselines,
         timing,
         peak_rss_mib: peak_rss_mib(),
         mean_correspondences: mean(|p| p.num_correspondences as f64),
-        checkpoint: options.checkpoint.clone(),
-        pnp: ransac.method.to_string(),
-        backend: options.backend.to_string(),
+        checkpoint: None,
+        pnp: run.ransac.method.to_string(),
+        backend: run.backend.to_string(),
     };
-    write_outputs(&options.out_dir, &summary, &pairs, &config.evaluation.thresholds)?;
-    if !options.quiet {
-        println!("{}", tables(&summary));
-    }
     Ok((summary, pairs))
 }
 
@@ -283,7 +355,7 @@ pub fn tables(s: &EvalSummary) -> String {
     let _ = writeln!(
         t,
         "Table 1 — inlier ratio / feature-match recall (τ_m = {}), {} pairs",
-        m.thresholds.tau_m, m.n_pairs
+        m.thresholds.tau_m, m.pose.n_pairs
     );
     let _ = writeln!(t, "| τ_d (px, 1/4 scale) | IR (%) | FMR (%) |\n|---|---|---|");
     for i in &m.inliers {
@@ -300,18 +372,30 @@ pub fn tables(s: &EvalSummary) -> String {
     };
     let _ = writeln!(
         t,
-        "\nTable 2 — registration (RTE < {} m, RRE < {}°), PnP {}",
+        "\nTable 2 — registration (RTE < {} m, RRE < {}°), PnP {}; RTE / RRE over the \
+         successes, medians over all pairs",
         m.thresholds.tau_t_m, m.thresholds.tau_r_deg, s.pnp
     );
-    let _ = writeln!(t, "| RR (%) | RTE (m) | RRE (°) | no pose |\n|---|---|---|---|");
     let _ = writeln!(
         t,
-        "| {:.2} | {} | {} | {} |",
-        100.0 * m.registration_recall,
-        ms(&m.rte_m),
-        ms(&m.rre_deg),
-        m.n_no_pose
+        "| | RR (%) | RTE (m) | RRE (°) | median RTE (m) | median RRE (°) | no pose |\n\
+         |---|---|---|---|---|---|---|"
     );
+    let median = |v: Option<f64>| v.map_or("—".to_string(), |v| format!("{v:.3}"));
+    for (name, p) in
+        [("model", &m.pose), ("no_motion", &s.baselines.no_motion), ("oracle", &s.baselines.oracle)]
+    {
+        let _ = writeln!(
+            t,
+            "| {name} | {:.2} | {} | {} | {} | {} | {} |",
+            100.0 * p.registration_recall,
+            ms(&p.rte_m),
+            ms(&p.rre_deg),
+            median(p.median_rte_m),
+            median(p.median_rre_deg),
+            p.n_no_pose
+        );
+    }
     let _ = writeln!(t, "\nTable 3 — time per pair ({}), peak memory", s.backend);
     let _ = writeln!(
         t,
@@ -343,7 +427,9 @@ fn write_outputs(
         let _ = write!(csv, ",ir_{t}");
     }
     csv.push_str(
-        ",rte_m,rre_deg,rre_geodesic_deg,success,pnp_inliers,data_ms,network_ms,pnp_ms,pnp_error\n",
+        ",rte_m,rre_deg,rre_geodesic_deg,success,pnp_inliers,data_ms,network_ms,pnp_ms,pnp_error,\
+         perturbation_yaw_deg,perturbation_translation_m,no_motion_rte_m,no_motion_rre_deg,\
+         oracle_rte_m,oracle_rre_deg\n",
     );
     for p in pairs {
         let _ = write!(csv, "{},{},{}", p.index, p.id, p.num_correspondences);
@@ -353,9 +439,11 @@ fn write_outputs(
         let e = |f: fn(&PoseErrors) -> f64| {
             p.errors.as_ref().map_or(String::new(), |e| format!("{:.6}", f(e)))
         };
+        let oracle =
+            |f: fn(&PoseErrors) -> f64| p.oracle.map_or(String::new(), |e| format!("{:.6}", f(&e)));
         let _ = writeln!(
             csv,
-            ",{},{},{},{},{},{:.3},{:.3},{:.3},{}",
+            ",{},{},{},{},{},{:.3},{:.3},{:.3},{},{:.4},{:.4},{:.6},{:.6},{},{}",
             e(|e| e.rte_m),
             e(|e| e.rre_deg),
             e(|e| e.rre_geodesic_deg),
@@ -364,7 +452,13 @@ fn write_outputs(
             p.data_ms,
             p.network_ms,
             p.pnp_ms,
-            p.pnp_error.as_deref().unwrap_or("").replace(',', ";")
+            p.pnp_error.as_deref().unwrap_or("").replace(',', ";"),
+            p.perturbation.yaw_deg,
+            p.perturbation.translation_m,
+            p.no_motion.rte_m,
+            p.no_motion.rre_deg,
+            oracle(|e| e.rte_m),
+            oracle(|e| e.rre_deg),
         );
     }
     checkpoint::write_atomic(&dir.join("pairs.csv"), csv.as_bytes())?;

@@ -11,6 +11,7 @@
 //! - [`register`]: one image + one cloud → pose and overlay.
 //! - [`report`]: progress bars / log lines, `metrics.jsonl`, loss curves.
 
+pub mod baselines;
 pub mod batch;
 pub mod checkpoint;
 pub mod config;
