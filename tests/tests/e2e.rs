@@ -89,6 +89,16 @@ fn train_resume_fine_and_evaluate() {
     )
     .unwrap();
     let fine = cfi2p_train::eval::load_fine(&config, Some(&run_a), &device).unwrap();
+    // the test protocol ran at fine step 0, every step and at the end, on the run's clock
+    let registration =
+        cfi2p_train::report::read_registration(&run_a.join("registration.jsonl")).unwrap();
+    let steps: Vec<usize> = registration.iter().map(|r| r.step).collect();
+    assert_eq!(steps, (0..=f.total_steps).collect::<Vec<_>>());
+    assert!(registration.windows(2).all(|w| w[0].elapsed_s < w[1].elapsed_s));
+    let coarse_state = checkpoint::load_state(&coarse_dir).unwrap();
+    assert!(registration[0].elapsed_s > coarse_state.elapsed_s, "the fine clock continues");
+    assert!(registration.iter().all(|r| r.n_pairs == 2 && r.oracle_rr >= r.no_motion_rr));
+    assert!(run_a.join("registration.png").is_file());
     let a_bin = coarse.bin_score.val().into_data();
     let b_bin = fine.coarse_model.bin_score.val().into_data();
     assert_eq!(a_bin, b_bin, "the coarse model changed during the fine stage");
@@ -163,7 +173,7 @@ fn train_resume_fine_and_evaluate() {
         quiet: true,
     };
     let (summary, pairs) = evaluate(&config, &options).unwrap();
-    assert_eq!(summary.metrics.n_pairs, 2);
+    assert_eq!(summary.metrics.pose.n_pairs, 2);
     assert_eq!(pairs.len(), 2);
     for file in [
         "summary.json",
@@ -177,6 +187,23 @@ fn train_resume_fine_and_evaluate() {
     }
     let csv = std::fs::read_to_string(eval_dir.join("pairs.csv")).unwrap();
     assert_eq!(csv.lines().count(), 3, "{csv}");
+    // the baselines: summary rows, and per pair the perturbation and the no-motion errors
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(eval_dir.join("summary.json")).unwrap()).unwrap();
+    for row in ["no_motion", "oracle"] {
+        let b = &json["baselines"][row];
+        assert!(b["registration_recall"].is_number() && b["n_pairs"] == 2, "{row}: {b}");
+    }
+    let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
+    for column in ["perturbation_yaw_deg", "perturbation_translation_m", "no_motion_rte_m"] {
+        assert!(header.contains(&column), "{column} missing from {header:?}");
+    }
+    for pair in &pairs {
+        // the identity pose is off by exactly the drawn translation (RTE = ‖Rᵀt‖ = ‖t‖)
+        let (t, rte) = (pair.perturbation.translation_m, pair.no_motion.rte_m);
+        assert!((t - rte).abs() < 1e-5, "{t} vs {rte}");
+        assert!(pair.oracle.is_some() || pair.num_correspondences < 4, "{pair:?}");
+    }
 
     // a checkpoint of another architecture is refused with the differing key
     let mut other = config.clone();

@@ -47,6 +47,10 @@ pub struct LoopState {
     pub best_val: Option<(usize, f32)>,
     /// Validation loss at this step, when one ran.
     pub val_loss: Option<f32>,
+    /// Training wall time of the run so far, seconds (steps, validations, evaluations and
+    /// checkpoints; the fine stage continues the coarse stage's count).
+    #[serde(default)]
+    pub elapsed_s: f64,
 }
 
 /// A pointer file's content.
@@ -214,11 +218,15 @@ pub fn load_training_state(
     let optim_path = dir.join(OPTIM_FILE);
     let optim =
         optim.load(&optim_path).map_err(|e| TrainError::checkpoint(&optim_path, e.to_string()))?;
+    Ok((optim, load_state(dir)?))
+}
+
+/// Loads the loop state of a checkpoint folder.
+pub fn load_state(dir: &Path) -> Result<LoopState> {
     let state_path = dir.join(STATE_FILE);
     let text = fs::read_to_string(&state_path).map_err(io(&state_path))?;
-    let state = serde_json::from_str(&text)
-        .map_err(|e| TrainError::checkpoint(&state_path, format!("bad loop state: {e}")))?;
-    Ok((optim, state))
+    serde_json::from_str(&text)
+        .map_err(|e| TrainError::checkpoint(&state_path, format!("bad loop state: {e}")))
 }
 
 /// Compares two configs through their JSON form (Burn configs have no `PartialEq`).
@@ -270,6 +278,7 @@ mod tests {
             seed: 1,
             best_val: None,
             val_loss: None,
+            elapsed_s: 1.5,
         }
     }
 

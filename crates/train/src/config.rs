@@ -221,6 +221,11 @@ pub struct StageConfig {
     /// Write the last checkpoint every this many steps, besides each validation and the end.
     #[serde(default)]
     pub checkpoint_every_steps: Option<usize>,
+    /// Fine stage only: run the test protocol (`[evaluation]`: split, `max_pairs`, PnP) at step
+    /// 0, every this many steps and at the end, into `registration.jsonl` and
+    /// `registration.png` (RR, IR, median RTE / RRE against training wall time).
+    #[serde(default)]
+    pub eval_every_steps: Option<usize>,
 }
 
 /// `[train]`: the seed and both stages.
@@ -247,6 +252,7 @@ impl Default for TrainSection {
                 val_max_batches: None,
                 max_steps: None,
                 checkpoint_every_steps: None,
+                eval_every_steps: None,
             },
             fine: StageConfig {
                 epochs: 5,
@@ -256,6 +262,7 @@ impl Default for TrainSection {
                 val_max_batches: None,
                 max_steps: None,
                 checkpoint_every_steps: None,
+                eval_every_steps: None,
             },
         }
     }
@@ -421,6 +428,14 @@ impl ExperimentConfig {
             if stage.batch_size == 0 || stage.val_batch_size == 0 || stage.val_every_steps == 0 {
                 return Err(format!("{name}: batch sizes and val_every_steps must be ≥ 1"));
             }
+            if stage.eval_every_steps == Some(0) {
+                return Err(format!("{name}.eval_every_steps must be ≥ 1"));
+            }
+        }
+        if self.train.coarse.eval_every_steps.is_some() {
+            return Err("train.coarse.eval_every_steps: registration needs the fine stage; set \
+                        it in [train.fine]"
+                .into());
         }
         for (name, s) in
             [("schedule.coarse", &self.schedule.coarse), ("schedule.fine", &self.schedule.fine)]
@@ -485,6 +500,19 @@ mod tests {
         assert!(e.contains("differs from the data grid"), "{e}");
         let grid = ExperimentConfig::from_toml(MINIMAL).unwrap().patch_grid().unwrap();
         assert_eq!((grid.width, grid.height, grid.patch_size), (64, 16, 4));
+    }
+
+    #[test]
+    fn eval_every_steps_is_for_the_fine_stage() {
+        let with = |table: &str, v: &str| {
+            ExperimentConfig::from_toml(&format!(
+                "{MINIMAL}[train.{table}]\nepochs = 1\nbatch_size = 1\nval_batch_size = 1\n\
+                 val_every_steps = 1\neval_every_steps = {v}\n"
+            ))
+        };
+        assert_eq!(with("fine", "5").unwrap().train.fine.eval_every_steps, Some(5));
+        assert!(with("fine", "0").unwrap_err().contains("eval_every_steps"));
+        assert!(with("coarse", "5").unwrap_err().contains("[train.fine]"));
     }
 
     #[test]

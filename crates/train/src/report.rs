@@ -40,8 +40,37 @@ pub struct MetricRecord {
     pub candidates: Option<usize>,
 }
 
-/// Appends a record to a JSON-lines file.
-pub fn append_jsonl(path: &Path, record: &MetricRecord) -> Result<()> {
+/// One line of `registration.jsonl`: the test protocol run during training.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RegistrationRecord {
+    /// `fine`.
+    pub stage: String,
+    /// Global step of the model evaluated.
+    pub step: usize,
+    /// Training wall time of the run at that step, seconds.
+    pub elapsed_s: f64,
+    /// Pairs evaluated.
+    pub n_pairs: usize,
+    /// The model's registration recall.
+    pub registration_recall: f64,
+    /// `(τ_d, mean IR)` at each τ_d of `[evaluation.thresholds]`.
+    pub inlier_ratios: Vec<(f64, f64)>,
+    /// The model's median RTE over all pairs (`None` when most pairs have no pose).
+    pub median_rte_m: Option<f64>,
+    /// The model's median RRE over all pairs.
+    pub median_rre_deg: Option<f64>,
+    /// Registration recall of the no-motion pose on the same pairs.
+    pub no_motion_rr: f64,
+    /// Median RTE / RRE of the no-motion pose.
+    pub no_motion_median_rte_m: Option<f64>,
+    /// Median RRE of the no-motion pose.
+    pub no_motion_median_rre_deg: Option<f64>,
+    /// Registration recall of the oracle.
+    pub oracle_rr: f64,
+}
+
+/// Appends a line to a JSON-lines file.
+fn append_line<T: Serialize>(path: &Path, record: &T) -> Result<()> {
     let mut f = OpenOptions::new()
         .create(true)
         .append(true)
@@ -51,14 +80,43 @@ pub fn append_jsonl(path: &Path, record: &MetricRecord) -> Result<()> {
     writeln!(f, "{line}").map_err(|e| TrainError::io(path, e))
 }
 
+/// Appends a registration record.
+pub fn append_registration(path: &Path, record: &RegistrationRecord) -> Result<()> {
+    append_line(path, record)
+}
+
+/// Reads `registration.jsonl`; for a step evaluated twice (a resumed run) the later line wins.
+pub fn read_registration(path: &Path) -> Result<Vec<RegistrationRecord>> {
+    let mut out: Vec<RegistrationRecord> = read_lines(path)?;
+    let mut seen = std::collections::HashSet::new();
+    out.reverse();
+    out.retain(|r| seen.insert((r.stage.clone(), r.step)));
+    out.reverse();
+    Ok(out)
+}
+
+fn read_lines<T: serde::de::DeserializeOwned>(path: &Path) -> Result<Vec<T>> {
+    let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, line)| {
+            serde_json::from_str(line)
+                .map_err(|e| TrainError::Other(format!("{}: line {}: {e}", path.display(), i + 1)))
+        })
+        .collect()
+}
+
+/// Appends a record to a JSON-lines file.
+pub fn append_jsonl(path: &Path, record: &MetricRecord) -> Result<()> {
+    append_line(path, record)
+}
+
 /// Reads `metrics.jsonl`; for a step logged twice (a resumed run redoes the steps after its
 /// last checkpoint) the later line wins.
 pub fn read_jsonl(path: &Path) -> Result<Vec<MetricRecord>> {
-    let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
     let mut out: Vec<MetricRecord> = Vec::new();
-    for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
-        let r: MetricRecord = serde_json::from_str(line)
-            .map_err(|e| TrainError::Other(format!("{}: line {}: {e}", path.display(), i + 1)))?;
+    for r in read_lines::<MetricRecord>(path)? {
         out.retain(|o| !(o.stage == r.stage && o.kind == r.kind && o.step == r.step));
         out.push(r);
     }
@@ -258,6 +316,79 @@ pub fn plot_losses(metrics: &Path, png: &Path) -> Result<()> {
     line_plot(png, "loss", "step", "loss", &series)
 }
 
+/// Redraws `registration.png` from `registration.jsonl`: on the left the model's RR and IR at
+/// the largest τ_d (%) with the no-motion and oracle RR, on the right the model's and the
+/// no-motion pose's median RTE (m) and RRE (°); both against training wall time (minutes).
+pub fn plot_registration(records: &Path, png: &Path) -> Result<()> {
+    let mut points = read_registration(records)?;
+    points.sort_by(|a, b| a.elapsed_s.total_cmp(&b.elapsed_s));
+    register_font();
+    let tmp = png.with_extension("tmp.png");
+    draw_registration(&tmp, &points)
+        .map_err(|e| TrainError::Other(format!("{}: plot failed: {e}", png.display())))?;
+    std::fs::rename(&tmp, png).map_err(|e| TrainError::io(png, e))
+}
+
+fn draw_registration(
+    path: &Path,
+    points: &[RegistrationRecord],
+) -> std::result::Result<(), Box<dyn std::error::Error>> {
+    let root = BitMapBackend::new(path, (1400, 540)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let (left, right) = root.split_horizontally(700);
+    let minutes = |r: &RegistrationRecord| r.elapsed_s / 60.0;
+    let series = |f: &dyn Fn(&RegistrationRecord) -> Option<f64>| -> Vec<(f64, f64)> {
+        points.iter().filter_map(|r| f(r).map(|v| (minutes(r), v))).collect()
+    };
+    let tau = points.first().and_then(|r| r.inlier_ratios.last()).map_or(0.0, |t| t.0);
+    let recall = [
+        ("model RR".to_string(), series(&|r| Some(100.0 * r.registration_recall)), 0),
+        (format!("model IR@{tau}"), series(&|r| r.inlier_ratios.last().map(|t| 100.0 * t.1)), 1),
+        ("no-motion RR".to_string(), series(&|r| Some(100.0 * r.no_motion_rr)), 2),
+        ("oracle RR".to_string(), series(&|r| Some(100.0 * r.oracle_rr)), 3),
+    ];
+    let errors = [
+        ("model median RTE (m)".to_string(), series(&|r| r.median_rte_m), 0),
+        ("model median RRE (°)".to_string(), series(&|r| r.median_rre_deg), 1),
+        ("no-motion median RTE (m)".to_string(), series(&|r| r.no_motion_median_rte_m), 2),
+        ("no-motion median RRE (°)".to_string(), series(&|r| r.no_motion_median_rre_deg), 3),
+    ];
+    let x1 = points.iter().map(minutes).fold(1e-3, f64::max);
+    for (area, title, y_label, lines, y_max) in [
+        (&left, "registration recall and inlier ratio", "%", &recall, 100.0),
+        (&right, "median pose errors over all pairs", "m / °", &errors, 0.0),
+    ] {
+        let top = lines
+            .iter()
+            .flat_map(|l| l.1.iter().map(|p| p.1))
+            .filter(|v| v.is_finite())
+            .fold(y_max, f64::max)
+            .max(1.0);
+        let mut chart = ChartBuilder::on(area)
+            .caption(title, ("sans-serif", 22))
+            .margin(12)
+            .x_label_area_size(40)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0.0..x1 * 1.02, 0.0..top * 1.05)?;
+        chart.configure_mesh().x_desc("training wall time (min)").y_desc(y_label).draw()?;
+        for (label, pts, color) in lines.iter() {
+            let color = Palette99::pick(*color).to_rgba();
+            chart
+                .draw_series(LineSeries::new(pts.iter().copied(), color.stroke_width(2)))?
+                .label(label.clone())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], color));
+            chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled())))?;
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()?;
+    }
+    root.present()?;
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -288,6 +419,44 @@ mod tests {
         plot_losses(&path, &png).unwrap();
         let img = image::open(&png).unwrap();
         assert_eq!((img.width(), img.height()), (900, 540));
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn registration_records_keep_the_last_line_per_step_and_plot() {
+        let dir = std::env::temp_dir().join(format!("cfi2p-report-reg-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("registration.jsonl");
+        let _ = std::fs::remove_file(&path);
+        let rec = |step, rr| RegistrationRecord {
+            stage: "fine".into(),
+            step,
+            elapsed_s: 60.0 * step as f64,
+            n_pairs: 8,
+            registration_recall: rr,
+            inlier_ratios: vec![(1.0, 0.1), (3.0, 0.4)],
+            median_rte_m: (rr > 0.5).then_some(1.5),
+            median_rre_deg: Some(12.0),
+            no_motion_rr: 0.125,
+            no_motion_median_rte_m: Some(4.0),
+            no_motion_median_rre_deg: Some(40.0),
+            oracle_rr: 1.0,
+        };
+        // step 10 evaluated twice (a resume): the second line wins
+        for (s, rr) in [(0, 0.0), (10, 0.25), (10, 0.375), (20, 0.75)] {
+            append_registration(&path, &rec(s, rr)).unwrap();
+        }
+        let back = read_registration(&path).unwrap();
+        assert_eq!(back.iter().map(|r| r.step).collect::<Vec<_>>(), vec![0, 10, 20]);
+        assert_eq!(back[1].registration_recall, 0.375);
+        assert_eq!(back[2], rec(20, 0.75));
+        let png = dir.join("registration.png");
+        plot_registration(&path, &png).unwrap();
+        let img = image::open(&png).unwrap();
+        assert_eq!((img.width(), img.height()), (1400, 540));
+        std::fs::write(&path, "{\"stage\": \"fine\"}\n").unwrap();
+        let err = read_registration(&path).unwrap_err().to_string();
+        assert!(err.contains("registration.jsonl") && err.contains("line 1"), "{err}");
         std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -34,7 +34,11 @@ use crate::batch::{Cfi2pBatcher, TrainBatch};
 use crate::checkpoint::{self, BEST, LAST, LoopState};
 use crate::config::{ExperimentConfig, OptimizerConfig, StageConfig, StepLrConfig};
 use crate::error::{Result, TrainError};
-use crate::report::{MetricRecord, Progress, append_jsonl, plot_losses};
+use crate::eval::{EvalRun, evaluate_model};
+use crate::report::{
+    MetricRecord, Progress, RegistrationRecord, append_jsonl, append_registration, plot_losses,
+    plot_registration,
+};
 use crate::source::SampleSource;
 use crate::stage::{StageKind, coarse_loss, fine_loss};
 
@@ -46,6 +50,10 @@ pub const RUN_INFO: &str = "run.json";
 pub const METRICS: &str = "metrics.jsonl";
 /// The loss curves.
 pub const LOSS_PNG: &str = "loss.png";
+/// The test protocol run during training (`[train.fine] eval_every_steps`).
+pub const REGISTRATION: &str = "registration.jsonl";
+/// Its curves against training wall time.
+pub const REGISTRATION_PNG: &str = "registration.png";
 
 /// `run.json`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -193,6 +201,10 @@ trait Trainable: Module + Sized {
         training: bool,
         seed: u64,
     ) -> Result<(Tensor<1>, Option<usize>)>;
+    /// The model as a whole FineI2P, which registers (the coarse stage alone does not).
+    fn as_fine(&self) -> Option<&FineI2P> {
+        None
+    }
 }
 
 impl Trainable for CoarseI2P {
@@ -222,6 +234,9 @@ impl Trainable for FineI2P {
         let (loss, l) = fine_loss(self, batch, &config.supervision, training, seed)?;
         Ok((loss, Some(l)))
     }
+    fn as_fine(&self) -> Option<&FineI2P> {
+        Some(self)
+    }
 }
 
 /// Trains (or resumes) the coarse stage of the run in `run_dir`.
@@ -237,7 +252,7 @@ pub fn train_coarse(
         device.seed(config.train.seed);
         c.init(&device)
     };
-    run_stage::<CoarseI2P>(run_dir, &config, &model_cfg, &device, init, options)
+    run_stage::<CoarseI2P>(run_dir, &config, &model_cfg, (&device, backend), init, 0.0, options)
 }
 
 /// Trains (or resumes) the fine stage: the coarse stage's best checkpoint is loaded into the
@@ -267,7 +282,19 @@ pub fn train_fine(
         model.coarse_model = coarse.clone();
         model
     };
-    run_stage::<FineI2P>(run_dir, &config, &model_cfg, &device, init_fine, options)
+    // the run's wall-time count continues from the coarse stage's last checkpoint
+    let coarse_elapsed_s = checkpoint::read_pointer(&coarse_dir.join(LAST))
+        .and_then(|p| checkpoint::load_state(&coarse_dir.join(p.dir)))
+        .map_or(0.0, |s| s.elapsed_s);
+    run_stage::<FineI2P>(
+        run_dir,
+        &config,
+        &model_cfg,
+        (&device, backend),
+        init_fine,
+        coarse_elapsed_s,
+        options,
+    )
 }
 
 fn stage_config(config: &ExperimentConfig, kind: StageKind) -> (&StageConfig, &StepLrConfig) {
@@ -303,21 +330,173 @@ fn prefetch(
     }
 }
 
+/// What a stage's loop reads and never changes: the config, the data, where records go.
+struct StageRun<'a> {
+    config: &'a ExperimentConfig,
+    kind: StageKind,
+    stage: &'a StageConfig,
+    schedule: &'a StepLrConfig,
+    device: &'a Device,
+    backend: Backend,
+    batcher: Cfi2pBatcher,
+    val_set: SampleSource,
+    /// The evaluation split, when the stage runs the test protocol as it trains.
+    eval_set: Option<Dataset>,
+    run_dir: &'a Path,
+    stage_dir: PathBuf,
+    metrics: PathBuf,
+    total: usize,
+    quiet: bool,
+}
+
+impl StageRun<'_> {
+    /// One optimizer step on a batch: the loss, the fine candidate count and the learning rate.
+    fn train_step<M: Trainable>(
+        &self,
+        model: M,
+        optim: &mut ModuleOptimizer,
+        state: &LoopState,
+        samples: Vec<Sample>,
+    ) -> Result<(M, f32, Option<usize>, f64)> {
+        let batch = self.batcher.try_batch(samples, self.device)?;
+        let seed = step_seed(self.config.train.seed, self.kind, state.step);
+        self.device.seed(seed);
+        let (loss, l) = model.loss(&batch, self.config, true, seed)?;
+        let value: f32 = loss.clone().into_scalar();
+        if !value.is_finite() {
+            return Err(TrainError::NonFinite { stage: self.kind.name(), value, step: state.step });
+        }
+        let lr = self.schedule.lr_at(state.epoch);
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        Ok((optim.step(lr, model, grads), value, l, lr))
+    }
+
+    /// The mean validation loss (`None` when no batch could be scored) and, for the fine stage,
+    /// how many batches had no candidates.
+    fn validate<M: Trainable>(&self, model: &M) -> Result<(Option<f32>, usize)> {
+        let eval = model.valid();
+        let inner = self.device.clone().inner();
+        let bs = self.stage.val_batch_size;
+        let n = self.val_set.len();
+        let mut batches = match self.kind {
+            StageKind::Coarse => n.div_ceil(bs),
+            // the reference's fine validation drops the last batch
+            StageKind::Fine => n / bs,
+        };
+        batches = batches.min(self.stage.val_max_batches.unwrap_or(usize::MAX));
+        let (mut sum, mut used, mut empty) = (0f64, 0usize, 0usize);
+        for v in 0..batches {
+            let indices: Vec<usize> = (v * bs..((v + 1) * bs).min(n)).collect();
+            let samples = self.val_set.get_many(&indices, 0)?;
+            let batch = self.batcher.try_batch(samples, &inner)?;
+            let seed = step_seed(self.config.train.seed, self.kind, v);
+            let (loss, l) = eval.loss(&batch, self.config, false, seed)?;
+            if l == Some(0) {
+                empty += 1;
+                continue;
+            }
+            sum += loss.into_scalar::<f32>() as f64;
+            used += 1;
+        }
+        Ok(((used > 0).then(|| (sum / used as f64) as f32), empty))
+    }
+
+    /// Appends one line to `metrics.jsonl`.
+    fn record(&self, state: &LoopState, epoch: usize, line: Line) -> Result<()> {
+        let (kind, loss, lr, samples_per_s, candidates) = match line {
+            Line::Train { loss, lr, samples_per_s, candidates } => {
+                ("train", Some(loss), Some(lr), Some(samples_per_s), candidates)
+            }
+            Line::Val { loss, empty } => {
+                ("val", loss, None, None, (self.kind == StageKind::Fine).then_some(empty))
+            }
+        };
+        append_jsonl(
+            &self.metrics,
+            &MetricRecord {
+                stage: self.kind.name().into(),
+                step: state.step,
+                epoch,
+                kind: kind.into(),
+                loss,
+                lr,
+                samples_per_s,
+                candidates,
+            },
+        )
+    }
+
+    /// Saves the model, optimizer and loop state, moving `last` (and `best` when asked).
+    fn checkpoint<M: Trainable>(
+        &self,
+        model: &M,
+        model_cfg: &M::Cfg,
+        optim: &ModuleOptimizer,
+        state: &LoopState,
+        best: bool,
+    ) -> Result<()> {
+        let pointers: &[&str] = if best { &[LAST, BEST] } else { &[LAST] };
+        checkpoint::save(&self.stage_dir, &model.valid(), model_cfg, optim, state, pointers)
+            .map(|_| ())
+    }
+
+    /// Runs the test protocol on the model (when this stage evaluates as it trains) and appends
+    /// it to `registration.jsonl` and `registration.png`.
+    fn evaluate_registration<M: Trainable>(&self, model: &M, state: &LoopState) -> Result<()> {
+        let (Some(dataset), Some(fine)) = (&self.eval_set, model.as_fine()) else {
+            return Ok(());
+        };
+        let evaluation = &self.config.evaluation;
+        let run = EvalRun {
+            dataset,
+            n: dataset.len().min(evaluation.max_pairs.unwrap_or(usize::MAX)),
+            ransac: evaluation.ransac(),
+            backend: self.backend,
+            quiet: true,
+        };
+        let inner = self.device.clone().inner();
+        let (summary, _) = evaluate_model(&fine.valid(), self.config, &run, &inner)?;
+        let (m, b) = (&summary.metrics, &summary.baselines);
+        let record = RegistrationRecord {
+            stage: self.kind.name().into(),
+            step: state.step,
+            elapsed_s: state.elapsed_s,
+            n_pairs: m.pose.n_pairs,
+            registration_recall: m.pose.registration_recall,
+            inlier_ratios: m.inliers.iter().map(|i| (i.tau_d_px, i.mean_inlier_ratio)).collect(),
+            median_rte_m: m.pose.median_rte_m,
+            median_rre_deg: m.pose.median_rre_deg,
+            no_motion_rr: b.no_motion.registration_recall,
+            no_motion_median_rte_m: b.no_motion.median_rte_m,
+            no_motion_median_rre_deg: b.no_motion.median_rre_deg,
+            oracle_rr: b.oracle.registration_recall,
+        };
+        let path = self.run_dir.join(REGISTRATION);
+        append_registration(&path, &record)?;
+        plot_registration(&path, &self.run_dir.join(REGISTRATION_PNG))
+    }
+}
+
+/// A line of `metrics.jsonl`.
+enum Line {
+    Train { loss: f32, lr: f64, samples_per_s: f64, candidates: Option<usize> },
+    Val { loss: Option<f32>, empty: usize },
+}
+
+/// Trains a stage, or resumes it from its last checkpoint: train → validate → checkpoint,
+/// with the test protocol at each validation when `eval_every_steps` divides the step.
 fn run_stage<M: Trainable>(
     run_dir: &Path,
     config: &ExperimentConfig,
     model_cfg: &M::Cfg,
-    device: &Device,
+    (device, backend): (&Device, Backend),
     init: impl Fn(&M::Cfg) -> M,
+    start_elapsed_s: f64,
     options: &TrainOptions,
 ) -> Result<StageOutcome> {
     let kind = M::KIND;
     let (stage, schedule) = stage_config(config, kind);
-    let stage_dir = run_dir.join(kind.name());
-    let metrics = run_dir.join(METRICS);
-    let batcher = batcher(config)?;
     let train_set = open_source(config, Split::Train)?;
-    let val_set = open_source(config, Split::Val)?;
     let steps_per_epoch = train_set.len() / stage.batch_size;
     if steps_per_epoch == 0 {
         return Err(TrainError::Other(format!(
@@ -327,13 +506,33 @@ fn run_stage<M: Trainable>(
             stage.batch_size
         )));
     }
-    let total = (stage.epochs * steps_per_epoch).min(stage.max_steps.unwrap_or(usize::MAX));
+    let eval_set = match stage.eval_every_steps {
+        Some(_) => Some(open_split(config, config.evaluation.split.into())?),
+        None => None,
+    };
+    let run = StageRun {
+        config,
+        kind,
+        stage,
+        schedule,
+        device,
+        backend,
+        batcher: batcher(config)?,
+        val_set: open_source(config, Split::Val)?,
+        eval_set,
+        run_dir,
+        stage_dir: run_dir.join(kind.name()),
+        metrics: run_dir.join(METRICS),
+        total: (stage.epochs * steps_per_epoch).min(stage.max_steps.unwrap_or(usize::MAX)),
+        quiet: options.quiet,
+    };
+    let total = run.total;
     let seed = config.train.seed;
 
     // fresh or resumed
-    let last = stage_dir.join(LAST);
+    let last = run.stage_dir.join(LAST);
     let (mut model, mut optim, mut state) = if last.is_file() {
-        let dir = stage_dir.join(checkpoint::read_pointer(&last)?.dir);
+        let dir = run.stage_dir.join(checkpoint::read_pointer(&last)?.dir);
         let (model, _) = checkpoint::load_model(&dir, Some(model_cfg), |c: &M::Cfg| init(c))?;
         let (optim, state) = checkpoint::load_training_state(&dir, optimizer(&config.optimizer))?;
         (model, optim, state)
@@ -346,6 +545,7 @@ fn run_stage<M: Trainable>(
             seed,
             best_val: None,
             val_loss: None,
+            elapsed_s: start_elapsed_s,
         };
         (init(model_cfg), optimizer(&config.optimizer), state)
     };
@@ -363,59 +563,26 @@ fn run_stage<M: Trainable>(
     let progress =
         Progress::new(kind.name(), state.step, total, state.epoch, stage.epochs, options.quiet);
     let say = |line: String| {
-        if !options.quiet {
+        if !run.quiet {
             progress.println(&line);
         }
     };
-    let validate = |model: &M| -> Result<(Option<f32>, usize)> {
-        let eval = model.valid();
-        let inner = device.clone().inner();
-        let bs = stage.val_batch_size;
-        let mut batches = val_set.len() / bs + usize::from(!val_set.len().is_multiple_of(bs));
-        if kind == StageKind::Fine {
-            batches = val_set.len() / bs; // the reference's fine validation drops the last batch
-        }
-        batches = batches.min(stage.val_max_batches.unwrap_or(usize::MAX));
-        let (mut sum, mut used, mut empty) = (0f64, 0usize, 0usize);
-        for v in 0..batches {
-            let indices: Vec<usize> = (v * bs..((v + 1) * bs).min(val_set.len())).collect();
-            let samples = val_set.get_many(&indices, 0)?;
-            let batch = batcher.try_batch(samples, &inner)?;
-            let (loss, l) = eval.loss(&batch, config, false, step_seed(seed, kind, v))?;
-            if l == Some(0) {
-                empty += 1;
-                continue;
-            }
-            sum += loss.into_scalar::<f32>() as f64;
-            used += 1;
-        }
-        Ok(((used > 0).then(|| (sum / used as f64) as f32), empty))
-    };
-
-    let save = |model: &M, optim: &ModuleOptimizer, state: &LoopState, ptrs: &[&str]| {
-        checkpoint::save(&stage_dir, &model.valid(), model_cfg, optim, state, ptrs)
-    };
+    // the wall-time count continues from the checkpoint: the time since it is lost with a kill
+    let (segment, base_elapsed) = (Instant::now(), state.elapsed_s);
+    let clock =
+        |state: &mut LoopState| state.elapsed_s = base_elapsed + segment.elapsed().as_secs_f64();
 
     if state.step == 0 && !last.is_file() {
-        let (val, empty) = validate(&model)?;
+        let (val, empty) = run.validate(&model)?;
         say(format!("{} step 0 validation loss {}", kind.name(), format_loss(val)));
-        append_jsonl(
-            &metrics,
-            &MetricRecord {
-                stage: kind.name().into(),
-                step: 0,
-                epoch: 0,
-                kind: "val".into(),
-                loss: val,
-                lr: None,
-                samples_per_s: None,
-                candidates: (kind == StageKind::Fine).then_some(empty),
-            },
-        )?;
+        run.record(&state, 0, Line::Val { loss: val, empty })?;
         outcome.val_losses.push((0, val));
         state.val_loss = val;
         state.best_val = val.map(|v| (0, v));
-        save(&model, &optim, &state, &[LAST, BEST])?;
+        clock(&mut state);
+        run.evaluate_registration(&model, &state)?;
+        clock(&mut state);
+        run.checkpoint(&model, model_cfg, &optim, &state, true)?;
     }
 
     let remaining = total.saturating_sub(state.step);
@@ -433,19 +600,12 @@ fn run_stage<M: Trainable>(
             if options.stop_after_step.is_some_and(|s| state.step >= s) {
                 break;
             }
+            // 1. train
             let samples =
                 rx.recv().map_err(|_| TrainError::Other("the data loader stopped".into()))??;
-            let batch = batcher.try_batch(samples, device)?;
-            let step_no = state.step;
-            device.seed(step_seed(seed, kind, step_no));
-            let (loss, l) = model.loss(&batch, config, true, step_seed(seed, kind, step_no))?;
-            let value: f32 = loss.clone().into_scalar();
-            if !value.is_finite() {
-                return Err(TrainError::NonFinite { stage: kind.name(), value, step: step_no });
-            }
-            let lr = schedule.lr_at(state.epoch);
-            let grads = GradientsParams::from_grads(loss.backward(), &model);
-            model = optim.step(lr, model, grads);
+            let (next, loss, candidates, lr) =
+                run.train_step(model, &mut optim, &state, samples)?;
+            model = next;
             let epoch = state.epoch;
             state.step += 1;
             state.batch_in_epoch += 1;
@@ -453,63 +613,51 @@ fn run_stage<M: Trainable>(
                 state.epoch += 1;
                 state.batch_in_epoch = 0;
             }
-            let rate = stage.batch_size as f64 / tick.elapsed().as_secs_f64().max(1e-9);
+            let samples_per_s = stage.batch_size as f64 / tick.elapsed().as_secs_f64().max(1e-9);
             tick = Instant::now();
-            outcome.train_losses.push((state.step, value));
-            progress.step(state.step, epoch, value, lr, rate);
-            append_jsonl(
-                &metrics,
-                &MetricRecord {
-                    stage: kind.name().into(),
-                    step: state.step,
-                    epoch,
-                    kind: "train".into(),
-                    loss: Some(value),
-                    lr: Some(lr),
-                    samples_per_s: Some(rate),
-                    candidates: l,
-                },
-            )?;
-            let validate_now =
-                state.step.is_multiple_of(stage.val_every_steps) || state.step == total;
+            outcome.train_losses.push((state.step, loss));
+            progress.step(state.step, epoch, loss, lr, samples_per_s);
+            run.record(&state, epoch, Line::Train { loss, lr, samples_per_s, candidates })?;
+
+            // 2. validate, evaluate, checkpoint
+            let at_end = state.step == total;
+            let validate_now = state.step.is_multiple_of(stage.val_every_steps) || at_end;
+            let evaluate_now =
+                stage.eval_every_steps.is_some_and(|k| state.step.is_multiple_of(k)) || at_end;
+            let mut better = false;
             if validate_now {
-                let (val, empty) = validate(&model)?;
+                let (val, empty) = run.validate(&model)?;
                 say(format!(
                     "{} step {} validation loss {}",
                     kind.name(),
                     state.step,
                     format_loss(val)
                 ));
-                append_jsonl(
-                    &metrics,
-                    &MetricRecord {
-                        stage: kind.name().into(),
-                        step: state.step,
-                        epoch,
-                        kind: "val".into(),
-                        loss: val,
-                        lr: None,
-                        samples_per_s: None,
-                        candidates: (kind == StageKind::Fine).then_some(empty),
-                    },
-                )?;
+                run.record(&state, epoch, Line::Val { loss: val, empty })?;
                 outcome.val_losses.push((state.step, val));
                 state.val_loss = val;
-                let better = match (val, state.best_val) {
+                better = match (val, state.best_val) {
                     (Some(v), Some((_, b))) => v < b,
                     (Some(_), None) => true,
                     (None, _) => false,
                 };
                 if better {
                     state.best_val = val.map(|v| (state.step, v));
-                    save(&model, &optim, &state, &[LAST, BEST])?;
-                } else {
-                    save(&model, &optim, &state, &[LAST])?;
                 }
-                plot_losses(&metrics, &run_dir.join(LOSS_PNG))?;
-            } else if stage.checkpoint_every_steps.is_some_and(|k| state.step.is_multiple_of(k)) {
-                state.val_loss = None;
-                save(&model, &optim, &state, &[LAST])?;
+                plot_losses(&run.metrics, &run_dir.join(LOSS_PNG))?;
+            }
+            if evaluate_now {
+                clock(&mut state);
+                run.evaluate_registration(&model, &state)?;
+            }
+            if validate_now
+                || stage.checkpoint_every_steps.is_some_and(|k| state.step.is_multiple_of(k))
+            {
+                if !validate_now {
+                    state.val_loss = None;
+                }
+                clock(&mut state);
+                run.checkpoint(&model, model_cfg, &optim, &state, better)?;
             }
         }
         Ok(())
@@ -517,7 +665,7 @@ fn run_stage<M: Trainable>(
     progress.finish();
     outcome.best = state.best_val;
     outcome.steps_done = state.step;
-    outcome.best_checkpoint = checkpoint::resolve(&stage_dir).ok();
+    outcome.best_checkpoint = checkpoint::resolve(&run.stage_dir).ok();
     Ok(outcome)
 }
 
