@@ -147,13 +147,56 @@ impl KittiDataset {
 }
 
 /// Scene-name lists of the nuScenes splits (CorrI2P: train = v1.0-trainval, test = v1.0-test,
-/// val = the first 400 test samples; with one devkit version, name the scenes of each split).
+/// val = the first 400 test samples; with one devkit version, name the scenes of each split),
+/// with optional half-open keyframe ranges within each named scene, to split one scene by time
+/// (`train_keyframe_range = [0, 30]`, `test_keyframe_range = [30, 41]`).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct NuScenesSplits {
     pub train: Vec<String>,
     pub val: Vec<String>,
     pub test: Vec<String>,
+    pub train_keyframe_range: Option<[usize; 2]>,
+    pub val_keyframe_range: Option<[usize; 2]>,
+    pub test_keyframe_range: Option<[usize; 2]>,
+}
+
+impl NuScenesSplits {
+    /// The scenes and keyframe range of a split.
+    fn of(&self, split: Split) -> (&[String], Option<[usize; 2]>) {
+        match split {
+            Split::Train => (&self.train, self.train_keyframe_range),
+            Split::Val => (&self.val, self.val_keyframe_range),
+            Split::Test => (&self.test, self.test_keyframe_range),
+        }
+    }
+}
+
+/// Keeps the keyframes of `range` in each scene; a range that is empty or passes a scene's last
+/// keyframe is an error naming the split and the scene.
+fn keyframes_in_range(
+    samples: Vec<NuScenesSampleRef>,
+    split: Split,
+    range: Option<[usize; 2]>,
+) -> Result<Vec<NuScenesSampleRef>, DataError> {
+    let Some([start, end]) = range else { return Ok(samples) };
+    if start >= end {
+        return Err(DataError::Config(format!(
+            "{split:?} keyframe range [{start}, {end}) is empty"
+        )));
+    }
+    let mut scenes: Vec<&str> = samples.iter().map(|s| s.scene.as_str()).collect();
+    scenes.dedup();
+    for scene in scenes {
+        let count = samples.iter().filter(|s| s.scene == scene).count();
+        if end > count {
+            return Err(DataError::Config(format!(
+                "{split:?} keyframe range [{start}, {end}) of {scene} passes its last keyframe \
+                 ({count} keyframes)"
+            )));
+        }
+    }
+    Ok(samples.into_iter().filter(|s| (start..end).contains(&s.index)).collect())
 }
 
 /// Counts of a dataset screening: samples kept, rejected (with the reason) and how clouds were
@@ -207,12 +250,8 @@ impl NuScenesDataset {
         preprocessing: NuScenesConfig,
         base_seed: u64,
     ) -> Result<Self, DataError> {
-        let scenes = match split {
-            Split::Train => &splits.train,
-            Split::Val => &splits.val,
-            Split::Test => &splits.test,
-        };
-        let samples = devkit.samples(scenes)?;
+        let (scenes, range) = splits.of(split);
+        let samples = keyframes_in_range(devkit.samples(scenes)?, split, range)?;
         let mode = if split == Split::Train { Mode::Train } else { Mode::Eval };
         Ok(Self {
             devkit,

@@ -223,3 +223,39 @@ fn sweeps_are_accumulated_when_their_files_exist() {
     assert!(loaded.frame.points.len() > single.frame.points.len());
     std::fs::remove_dir_all(&root).unwrap();
 }
+
+#[test]
+fn keyframe_ranges_split_a_scene_by_time() {
+    use cfi2p_data::dataset::{NuScenesDataset, NuScenesSplits};
+    use cfi2p_data::kitti::Split;
+    let Some(devkit) = devkit() else { return };
+    let splits = NuScenesSplits {
+        train: vec![SCENE.into()],
+        test: vec![SCENE.into()],
+        train_keyframe_range: Some([0, 30]),
+        test_keyframe_range: Some([30, 41]),
+        ..NuScenesSplits::default()
+    };
+    let open = |splits: &NuScenesSplits, split| {
+        NuScenesDataset::open(
+            devkit.clone(),
+            splits,
+            split,
+            nuscenes_processing(),
+            NuScenesConfig::default(),
+            0,
+        )
+    };
+    let train = open(&splits, Split::Train).unwrap();
+    let test = open(&splits, Split::Test).unwrap();
+    let indices = |d: &NuScenesDataset| d.samples().iter().map(|s| s.index).collect::<Vec<_>>();
+    assert_eq!(indices(&train), (0..30).collect::<Vec<_>>());
+    assert_eq!(indices(&test), (30..41).collect::<Vec<_>>());
+    // the test keyframes come after every training keyframe
+    assert!(train.samples().iter().all(|s| s.scene == SCENE));
+    let past = NuScenesSplits { test_keyframe_range: Some([30, 42]), ..splits.clone() };
+    let error = open(&past, Split::Test).unwrap_err().to_string();
+    assert!(error.contains(SCENE) && error.contains("41 keyframes"), "{error}");
+    let empty = NuScenesSplits { train_keyframe_range: Some([3, 3]), ..splits };
+    assert!(open(&empty, Split::Train).unwrap_err().to_string().contains("empty"));
+}

@@ -7,8 +7,8 @@ mod common;
 mod grads;
 
 use burn::prelude::*;
-use cfi2p_model::weights::{load_state_dict, named_gradients};
 use cfi2p_model::CoarseI2PConfig;
+use cfi2p_model::weights::{load_state_dict, named_gradients};
 use cfi2p_supervision::{Reduction, coarse_matching_loss};
 use common::{assert_close, parity_file};
 use grads::{LOSS_REL_TOL, batch_input, check_grads, grad_keys};
