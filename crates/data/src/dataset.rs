@@ -414,10 +414,14 @@ impl SyntheticDataset {
         Ok(crate::synthetic::generate(&self.scene, self.scene_seed(index))?)
     }
 
+    /// Generates scene `index` as the pipeline's [`CameraFrame`].
+    pub fn camera_frame(&self, index: usize) -> Result<CameraFrame, DataError> {
+        Ok(crate::synthetic::camera_frame(&self.frame(index)?, index))
+    }
+
     pub fn get(&self, index: usize, epoch: u64) -> Result<Sample, DataError> {
-        let frame = self.frame(index)?;
         process_frame(
-            &frame.camera_frame(index),
+            &self.camera_frame(index)?,
             &self.config,
             self.mode,
             &mut SeededDraws::new(self.seed(index, epoch)),

@@ -1,15 +1,11 @@
 //! The reference npy layout as a dataset (`<shared>/data/kitti-odometry-npy`: seq 09 frames 0–2).
 
-#[path = "../../../tests/src/shared.rs"]
-#[allow(dead_code)]
-mod shared;
-
 use cfi2p_data::dataset::{KittiDataset, KittiSource};
 use cfi2p_data::kitti::{KittiNpyLayout, KittiSplits, Split};
 use cfi2p_data::{DataError, ProcessingConfig};
 
 fn dataset(split: Split) -> Option<Result<KittiDataset, DataError>> {
-    let dir = shared::shared_dir()?;
+    let dir = cfi2p_testkit::shared_dir()?;
     let layout = KittiNpyLayout::new(dir.join("data/kitti-odometry-npy"));
     let splits =
         KittiSplits { train: vec![9], test: vec![9], val: vec![9], ..KittiSplits::default() };
@@ -55,7 +51,7 @@ fn training_draws_change_with_the_epoch() {
 
 #[test]
 fn a_sequence_without_frames_fails_at_open() {
-    let Some(dir) = shared::shared_dir() else { return };
+    let Some(dir) = cfi2p_testkit::shared_dir() else { return };
     let layout = KittiNpyLayout::new(dir.join("data/kitti-odometry-npy"));
     let splits = KittiSplits { test: vec![10], ..KittiSplits::default() };
     // Seq 10 has a calib but no frames in the demo: its image folder is missing.
@@ -74,7 +70,7 @@ fn a_sequence_without_frames_fails_at_open() {
 fn bad_samples_can_be_skipped_and_counted() {
     use cfi2p_data::config::{BadSamples, DataConfig};
     use cfi2p_data::dataset::Dataset;
-    let Some(shared_dir) = shared::shared_dir() else { return };
+    let Some(shared_dir) = cfi2p_testkit::shared_dir() else { return };
     // A copy of the demo layout (seq 09 frames 0 and 1) with frame 1's cloud truncated.
     let root = std::env::temp_dir().join(format!("cfi2p-skip-{}", std::process::id()));
     let demo = shared_dir.join("data/kitti-odometry-npy");

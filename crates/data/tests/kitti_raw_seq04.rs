@@ -1,10 +1,6 @@
 //! Raw KITTI Odometry, sequence 04 of `<shared>/data/kitti-odometry` (frames 0–15): the
 //! official layout read natively, checked against the facts of the data README.
 
-#[path = "../../../tests/src/shared.rs"]
-#[allow(dead_code)]
-mod shared;
-
 use cfi2p_data::kitti::{KittiSampleRef, KittiSplits, Split};
 use cfi2p_data::kitti_raw::{KittiRawLayout, voxel_down_sample};
 use cfi2p_data::process::transform_points;
@@ -21,7 +17,7 @@ const IN_IMAGE_SHARE: std::ops::RangeInclusive<f64> = 0.12..=0.20;
 const ALIGNED_MEDIAN_MAX_M: f64 = 0.1;
 
 fn layout() -> Option<KittiRawLayout> {
-    let dir = shared::shared_dir()?;
+    let dir = cfi2p_testkit::shared_dir()?;
     Some(KittiRawLayout::new(dir.join("data/kitti-odometry")))
 }
 

@@ -1,10 +1,6 @@
 //! nuScenes v1.0-mini scene-0916 (`<shared>/data/nuscenes-mini`): devkit tables, the
 //! keyframes-only fallback (its sweeps are absent), projections into CAM_FRONT.
 
-#[path = "../../../tests/src/shared.rs"]
-#[allow(dead_code)]
-mod shared;
-
 use cfi2p_data::nuscenes::{
     Accumulation, AccumulationUsed, NuScenesConfig, NuScenesDevkit, NuScenesSampleRef,
     nuscenes_processing, read_pcd_bin,
@@ -18,7 +14,7 @@ const SCENE: &str = "scene-0916";
 const IN_IMAGE_SHARE: std::ops::RangeInclusive<f64> = 0.05..=0.20;
 
 fn devkit() -> Option<NuScenesDevkit> {
-    let dir = shared::shared_dir()?;
+    let dir = cfi2p_testkit::shared_dir()?;
     Some(NuScenesDevkit::open(dir.join("data/nuscenes-mini"), "v1.0-mini").unwrap())
 }
 
@@ -182,7 +178,7 @@ fn unknown_scene_in_a_split_is_an_error() {
 
 #[test]
 fn sweeps_are_accumulated_when_their_files_exist() {
-    let Some(shared_dir) = shared::shared_dir() else { return };
+    let Some(shared_dir) = cfi2p_testkit::shared_dir() else { return };
     let Some(devkit) = devkit() else { return };
     let sample = keyframes(&devkit)[20].clone();
     // A temporary devkit copy whose sweep files exist: each sweep the loader reads is a copy of

@@ -4,18 +4,11 @@
 //! The fixture folder is `$CFI2P_PARITY_DIR`, else `<shared>/fixtures/parity`; the frame is read
 //! from `<shared>/data/kitti-odometry-npy`. Every expected value comes from the fixture file.
 
-#[path = "../../../tests/src/shared.rs"]
-#[allow(dead_code)]
-mod shared;
-
-use std::collections::HashMap;
-use std::path::PathBuf;
-
 use cfi2p_data::kitti::{KittiNpyLayout, KittiSampleRef};
 use cfi2p_data::process::{centre_crop_offset, process_frame_traced};
 use cfi2p_data::{KittiCamera, Mode, ProcessingConfig, RecordedDraws};
 use cfi2p_geometry::camera::scaled_size;
-use safetensors::{Dtype, SafeTensors};
+use cfi2p_testkit::Fixture;
 
 /// Float geometry computed in float64 from the same float32 inputs: only the summation order
 /// of numpy's BLAS dot products can differ (a few ulp of values up to ~100 m).
@@ -26,65 +19,6 @@ const F32_TOL: f64 = 1e-5;
 /// The resized image may differ by one grey level (OpenCV's vector and scalar paths round
 /// differently in its general bilinear case).
 const IMAGE_LEVEL_TOL: i32 = 1;
-
-struct Fixture {
-    bytes: Vec<u8>,
-}
-
-impl Fixture {
-    fn tensors(&self) -> SafeTensors<'_> {
-        SafeTensors::deserialize(&self.bytes).expect("sample.safetensors")
-    }
-
-    fn info(&self) -> HashMap<String, String> {
-        let (_, metadata) = SafeTensors::read_metadata(&self.bytes).unwrap();
-        let info = &metadata.metadata().as_ref().unwrap()["info"];
-        let json: serde_json::Value = serde_json::from_str(info).unwrap();
-        json.as_object()
-            .unwrap()
-            .iter()
-            .map(|(k, v)| {
-                (k.clone(), v.as_str().map(String::from).unwrap_or_else(|| v.to_string()))
-            })
-            .collect()
-    }
-
-    fn f64s(&self, name: &str) -> (Vec<usize>, Vec<f64>) {
-        let tensors = self.tensors();
-        let view = tensors.tensor(name).unwrap_or_else(|e| panic!("{name}: {e}"));
-        let data = view.data();
-        let values = match view.dtype() {
-            Dtype::F64 => {
-                data.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect()
-            }
-            Dtype::F32 => data
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64)
-                .collect(),
-            other => panic!("{name}: dtype {other:?}"),
-        };
-        (view.shape().to_vec(), values)
-    }
-
-    fn i64s(&self, name: &str) -> (Vec<usize>, Vec<i64>) {
-        let tensors = self.tensors();
-        let view = tensors.tensor(name).unwrap_or_else(|e| panic!("{name}: {e}"));
-        assert_eq!(view.dtype(), Dtype::I64, "{name}");
-        let values = view
-            .data()
-            .chunks_exact(8)
-            .map(|c| i64::from_le_bytes(c.try_into().unwrap()))
-            .collect();
-        (view.shape().to_vec(), values)
-    }
-
-    fn u8s(&self, name: &str) -> (Vec<usize>, Vec<u8>) {
-        let tensors = self.tensors();
-        let view = tensors.tensor(name).unwrap_or_else(|e| panic!("{name}: {e}"));
-        assert_eq!(view.dtype(), Dtype::U8, "{name}");
-        (view.shape().to_vec(), view.data().to_vec())
-    }
-}
 
 /// Largest |a − b| (or relative to max(1, |b|)), asserting equal lengths.
 fn max_diff(name: &str, ours: &[f64], expected: &[f64], relative: bool) -> f64 {
@@ -117,11 +51,9 @@ fn matrix_values<const R: usize, const C: usize, T: nalgebra::Scalar + Copy + In
 
 #[test]
 fn parity_with_the_reference_loader_sample() {
-    let Some(shared_dir) = shared::shared_dir() else { return };
-    let parity_dir = std::env::var_os("CFI2P_PARITY_DIR")
-        .map(PathBuf::from)
-        .unwrap_or_else(|| shared_dir.join("fixtures/parity"));
-    let fixture = Fixture { bytes: std::fs::read(parity_dir.join("sample.safetensors")).unwrap() };
+    let Some(shared_dir) = cfi2p_testkit::shared_dir() else { return };
+    let Some(parity_dir) = cfi2p_testkit::parity_dir() else { return };
+    let fixture = Fixture::open(&parity_dir, "sample.safetensors");
     let info = fixture.info();
     assert_eq!(info["mode"], "test", "the fixture is a test-mode sample");
     let sequence: u32 = info["seq"].parse().unwrap();
@@ -137,18 +69,18 @@ fn parity_with_the_reference_loader_sample() {
         ("Tr_4x4", calib.velodyne_to_cam0_matrix()),
         ("P_Tr", calib.velodyne_to_camera_matrix(camera)),
     ] {
-        check(name, &matrix_values(&ours), &fixture.f64s(name).1, 0.0, false);
+        check(name, &matrix_values(&ours), &fixture.f64s(name).0, 0.0, false);
     }
 
     let loaded = layout.load(KittiSampleRef { sequence, frame, camera }).unwrap();
-    assert_eq!(loaded.points.len() as i64, fixture.i64s("raw_num_points").1[0]);
+    assert_eq!(loaded.points.len() as i64, fixture.i64s("raw_num_points").0[0]);
 
     // §1.4 step 5: the resized image (the reference's `cv2.resize`, HWC).
-    let (_, resized_hw) = fixture.i64s("resized_hw");
+    let (resized_hw, _) = fixture.i64s("resized_hw");
     let (width, height) = scaled_size(loaded.image.width, loaded.image.height, 0.5);
     assert_eq!([height as i64, width as i64], [resized_hw[0], resized_hw[1]]);
     let resized = loaded.image.resize_linear(width, height);
-    let (shape, expected) = fixture.u8s("img_resized_u8");
+    let (expected, shape) = fixture.u8s("img_resized_u8");
     assert_eq!(shape, vec![height, width, 3]);
     let level_diff = resized.data.iter().zip(&expected).map(|(&a, &b)| (a as i32 - b as i32).abs());
     let differing = level_diff.clone().filter(|&d| d > 0).count();
@@ -158,25 +90,25 @@ fn parity_with_the_reference_loader_sample() {
 
     let config = ProcessingConfig::kitti();
     let crop = centre_crop_offset(width, height, config.crop_width, config.crop_height);
-    assert_eq!(vec![crop.0 as i64, crop.1 as i64], fixture.i64s("crop_dx_dy").1);
+    assert_eq!(vec![crop.0 as i64, crop.1 as i64], fixture.i64s("crop_dx_dy").0);
 
     // The whole of §1.4 with the recorded draws.
     let to_usize = |v: Vec<i64>| v.into_iter().map(|i| i as usize).collect::<Vec<_>>();
-    let uniform = fixture.f64s("uniform_draws").1;
+    let uniform = fixture.f64s("uniform_draws").0;
     let mut draws = RecordedDraws {
-        point_subset: Some(to_usize(fixture.i64s("choice_idx").1)),
+        point_subset: Some(to_usize(fixture.i64s("choice_idx").0)),
         perturbation: Some(uniform.clone().try_into().unwrap()),
-        node_subset: Some(to_usize(fixture.i64s("node_subset_idx").1)),
-        fps_start: Some(fixture.i64s("fps_start").1[0] as usize),
+        node_subset: Some(to_usize(fixture.i64s("node_subset_idx").0)),
+        fps_start: Some(fixture.i64s("fps_start").0[0] as usize),
         ..Default::default()
     };
     let (sample, trace) = process_frame_traced(&loaded, &config, Mode::Eval, &mut draws).unwrap();
 
-    assert_eq!(trace.point_indices, to_usize(fixture.i64s("choice_idx").1));
+    assert_eq!(trace.point_indices, to_usize(fixture.i64s("choice_idx").0));
     check(
         "pc_cam_f64",
         &channel_major(&trace.points_camera),
-        &fixture.f64s("pc_cam_f64").1,
+        &fixture.f64s("pc_cam_f64").0,
         F64_GEOMETRY_TOL,
         false,
     );
@@ -188,11 +120,11 @@ fn parity_with_the_reference_loader_sample() {
         ("K_crop", trace.intrinsics.cropped),
         ("K", sample.intrinsics_f32),
     ] {
-        check(name, &matrix_values(&ours), &fixture.f64s(name).1, 0.0, false);
+        check(name, &matrix_values(&ours), &fixture.f64s(name).0, 0.0, false);
     }
 
     // Crop and network image: the crop is exact given the resized image.
-    let (_, crop_expected) = fixture.u8s("img_crop_u8");
+    let (crop_expected, _) = fixture.u8s("img_crop_u8");
     let crop_ours = resized.crop(crop.0, crop.1, config.crop_width, config.crop_height).unwrap();
     let crop_worst = crop_ours
         .data
@@ -203,52 +135,52 @@ fn parity_with_the_reference_loader_sample() {
         .unwrap();
     assert!(crop_worst <= IMAGE_LEVEL_TOL);
     let img: Vec<f64> = sample.img.iter().map(|&v| v as f64).collect();
-    check("img", &img, &fixture.f64s("img").1, IMAGE_LEVEL_TOL as f64 / 255.0 + 1e-7, false);
+    check("img", &img, &fixture.f64s("img").0, IMAGE_LEVEL_TOL as f64 / 255.0 + 1e-7, false);
 
     // Projection and mask (step 9).
-    let (_, mask) = fixture.u8s("pc_mask");
+    let (mask, _) = fixture.u8s("pc_mask");
     let ours_mask: Vec<u8> = sample.pcd_masks.iter().map(|&m| m as u8).collect();
     assert_eq!(
         ours_mask.iter().map(|&m| m as usize).sum::<usize>(),
         mask.iter().map(|&m| m as usize).sum::<usize>()
     );
     assert_eq!(ours_mask, mask, "pc_mask");
-    let (_, point_xy) = fixture.i64s("point_xy");
+    let (point_xy, _) = fixture.i64s("point_xy");
     let ours_xy: Vec<i64> =
         (0..2).flat_map(|c| sample.pcd_pixels.iter().map(move |p| p[c])).collect();
     assert_eq!(ours_xy, point_xy, "point_xy");
     let ours_xy_float: Vec<f64> =
         (0..2).flat_map(|c| sample.pcd_pixels_float.iter().map(move |p| p[c] as f64)).collect();
-    check("point_xy_float", &ours_xy_float, &fixture.f64s("point_xy_float").1, F32_TOL, true);
+    check("point_xy_float", &ours_xy_float, &fixture.f64s("point_xy_float").0, F32_TOL, true);
     let depths: Vec<f64> = sample.pcd_depths.iter().map(|&z| z as f64).collect();
-    check("point_z", &depths, &fixture.f64s("point_z").1, F32_TOL, false);
+    check("point_z", &depths, &fixture.f64s("point_z").0, F32_TOL, false);
 
     // Perturbation and pose (steps 10–11).
     assert_eq!(sample.perturbation.draws.to_vec(), uniform);
     check(
         "P_rand",
         &matrix_values(&sample.perturbation.camera_to_perturbed_f32),
-        &fixture.f64s("P_rand").1,
+        &fixture.f64s("P_rand").0,
         0.0,
         false,
     );
-    check("P", &matrix_values(&sample.gt_pose_f32), &fixture.f64s("P").1, F32_TOL, false);
+    check("P", &matrix_values(&sample.gt_pose_f32), &fixture.f64s("P").0, F32_TOL, false);
     let points: Vec<[f64; 3]> = sample.pcd_points.iter().map(|p| p.map(f64::from)).collect();
-    check("pc", &channel_major(&points), &fixture.f64s("pc").1, F32_TOL, false);
+    check("pc", &channel_major(&points), &fixture.f64s("pc").0, F32_TOL, false);
 
     // Nodes in FPS order and point → node (steps 12–13).
-    assert_eq!(trace.fps_order, to_usize(fixture.i64s("fps_idx").1), "fps_idx");
+    assert_eq!(trace.fps_order, to_usize(fixture.i64s("fps_idx").0), "fps_idx");
     check(
         "node_f64",
         &channel_major(&trace.nodes_f64),
-        &fixture.f64s("node_f64").1,
+        &fixture.f64s("node_f64").0,
         F64_GEOMETRY_TOL,
         false,
     );
     let nodes: Vec<[f64; 3]> = sample.pcd_nodes.iter().map(|p| p.map(f64::from)).collect();
-    check("node", &channel_major(&nodes), &fixture.f64s("node").1, F32_TOL, false);
+    check("node", &channel_major(&nodes), &fixture.f64s("node").0, F32_TOL, false);
     let pt2node: Vec<i64> = sample.pcd_node_indices.iter().map(|&i| i as i64).collect();
-    let (_, expected_pt2node) = fixture.i64s("pt2node");
+    let (expected_pt2node, _) = fixture.i64s("pt2node");
     let mismatched = pt2node.iter().zip(&expected_pt2node).filter(|(a, b)| a != b).count();
     eprintln!("parity pt2node          {mismatched} of {} differ", pt2node.len());
     assert_eq!(mismatched, 0, "pt2node");

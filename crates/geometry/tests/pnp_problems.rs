@@ -1,9 +1,6 @@
 //! The solvers on the 240 shared pose problems, against OpenCV 4.12's recorded results
 //! (`shared/fixtures/pnp/results_opencv-4.12.0.json`, method `cv_ransac_epnp`).
 
-#[path = "../../../tests/src/shared.rs"]
-mod shared;
-
 use cfi2p_geometry::pnp::problems::{
     GroupSummary, PnpProblem, ResultRecord, load_problem_set, load_results, pose_errors, summarise,
 };
@@ -56,7 +53,7 @@ fn opencv_groups(dir: &std::path::Path, problems: &[PnpProblem]) -> Vec<GroupSum
 
 #[test]
 fn default_solver_beats_opencv_in_every_group() {
-    let Some(dir) = shared::shared_path("fixtures/pnp") else { return };
+    let Some(dir) = cfi2p_testkit::shared_path("fixtures/pnp") else { return };
     let problems = load_problem_set(&dir).unwrap();
     assert_eq!(problems.len(), 240);
     let opencv = opencv_groups(&dir, &problems);
@@ -86,7 +83,7 @@ fn default_solver_beats_opencv_in_every_group() {
 
 #[test]
 fn parity_mode_success_matches_opencv_in_every_group() {
-    let Some(dir) = shared::shared_path("fixtures/pnp") else { return };
+    let Some(dir) = cfi2p_testkit::shared_path("fixtures/pnp") else { return };
     let problems = load_problem_set(&dir).unwrap();
     let opencv = opencv_groups(&dir, &problems);
     // Two threads: the machine has two cores and each solve is single-threaded.

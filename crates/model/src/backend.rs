@@ -8,19 +8,6 @@ use std::str::FromStr;
 use burn::prelude::Device;
 use serde::{Deserialize, Serialize};
 
-/// Whether `device` is a CPU device without autodiff, where the fused host MLP replaces tensor
-/// ops: no gradient is needed and the data is already in RAM.
-pub fn is_host_inference(device: &Device) -> bool {
-    use burn_dispatch::DispatchDevice;
-    match device.as_dispatch() {
-        #[cfg(feature = "flex")]
-        DispatchDevice::Flex(_) => true,
-        #[cfg(feature = "ndarray")]
-        DispatchDevice::NdArray(_) => true,
-        _ => false,
-    }
-}
-
 /// A compute backend, as chosen with a `--backend` flag or a config file.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]

@@ -7,9 +7,9 @@ use burn::module::Param;
 use burn::prelude::*;
 
 use crate::image::{ImageTransformer, ImageTransformerConfig};
-use crate::matching::log_optimal_transport;
 use crate::point::{PointTransformer, PointTransformerConfig, PointTransformerOutput};
 use crate::transformer::{Block, BlockConfig};
+use cfi2p_kernels::log_optimal_transport;
 
 /// Sizes of the coarse model; the defaults are the official KITTI configuration.
 #[derive(Config, Debug)]

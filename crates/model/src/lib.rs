@@ -20,16 +20,13 @@
 //! Rust field names are the PyTorch attribute names, so an official `state_dict` loads through
 //! the small key map documented in [`weights`].
 
-pub mod alloc;
 pub mod backend;
 pub mod checkpoint;
 pub mod coarse;
 pub mod fine;
 pub mod image;
-pub mod matching;
 pub mod ops;
 pub mod point;
-pub mod threads;
 pub mod transformer;
 pub mod weights;
 

@@ -1,13 +1,12 @@
 //! Coarse forward parity (fixture README §5): `weights.safetensors` (`coarse_model.*`) +
 //! `sample.safetensors` → every tensor of `coarse.safetensors`, in eval mode.
 
-mod common;
+use cfi2p_testkit::model::{assert_close, parity_file, sorted_rows};
 
 use burn::prelude::*;
 use cfi2p_model::coarse::CoarseInput;
 use cfi2p_model::weights::load_state_dict;
 use cfi2p_model::{CoarseI2P, CoarseI2PConfig, StateDict};
-use common::{assert_close, parity_file, sorted_rows};
 
 /// Every stored intermediate, relative to its largest |value| (issue acceptance: 1e-4; the
 /// fixtures' own float32-vs-float64 spread is ~1e-6 of the max, README §9).

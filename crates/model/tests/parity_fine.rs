@@ -2,7 +2,7 @@
 //! mode, replaying the recorded random patch fills (`top3_used`); and the test-time extraction
 //! from the stored inputs.
 
-mod common;
+use cfi2p_testkit::model::{assert_close, diff, parity_file};
 
 use burn::prelude::*;
 use cfi2p_model::StateDict;
@@ -12,7 +12,6 @@ use cfi2p_model::fine::{
     extract_correspondences,
 };
 use cfi2p_model::weights::load_state_dict;
-use common::{assert_close, diff, parity_file};
 
 /// Every stored intermediate, relative to its largest |value| (issue acceptance: 1e-4).
 const REL_TOL: f32 = 1e-4;

@@ -2,16 +2,14 @@
 //! training mode → the coarse and fine losses (through `cfi2p-supervision`) and the stored
 //! parameter gradients.
 
-mod common;
-#[path = "common/grads.rs"]
-mod grads;
+use cfi2p_testkit::model::{
+    LOSS_REL_TOL, assert_close, batch_input, check_grads, grad_keys, parity_file,
+};
 
 use burn::prelude::*;
 use cfi2p_model::CoarseI2PConfig;
 use cfi2p_model::weights::{load_state_dict, named_gradients};
 use cfi2p_supervision::{Reduction, coarse_matching_loss};
-use common::{assert_close, parity_file};
-use grads::{LOSS_REL_TOL, batch_input, check_grads, grad_keys};
 
 /// Train-mode activations (batch statistics over 2 images), relative to their max.
 const ACT_REL_TOL: f32 = 1e-4;

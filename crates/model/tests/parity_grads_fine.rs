@@ -3,16 +3,12 @@
 //! training mode → the coarse and fine losses (through `cfi2p-supervision`) and the stored
 //! parameter gradients.
 
-mod common;
-#[path = "common/grads.rs"]
-mod grads;
+use cfi2p_testkit::model::{LOSS_REL_TOL, batch_input, check_grads, grad_keys, parity_file};
 
 use burn::prelude::*;
 use cfi2p_model::fine::{Candidates, FineI2PConfig, FineInput, SamplingReplay};
 use cfi2p_model::weights::{load_state_dict, named_gradients};
 use cfi2p_supervision::{Reduction, fine_matching_loss};
-use common::parity_file;
-use grads::{LOSS_REL_TOL, batch_input, check_grads, grad_keys};
 
 #[test]
 fn parity_grads_fine() {

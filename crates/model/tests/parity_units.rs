@@ -3,13 +3,13 @@
 //!
 //! Skips (one line) when the shared fixtures are absent; `CFI2P_PARITY_DIR` overrides the folder.
 
-mod common;
+use cfi2p_testkit::model::{assert_close, diff, parity_file, sorted_rows};
 
 use burn::module::Module;
 use burn::prelude::*;
+use cfi2p_kernels::log_optimal_transport;
 use cfi2p_model::StateDict;
 use cfi2p_model::image::{ResidualBlock2d, ResidualBlock2dConfig};
-use cfi2p_model::matching::log_optimal_transport;
 use cfi2p_model::point::{
     ConvBnReluRes1dConfig, GroupPointTransformerConfig, KnnPointTransformerConfig,
     MiniPointNetConfig,
@@ -18,7 +18,6 @@ use cfi2p_model::transformer::{
     BlockConfig, LinearAttentionConfig, sinusoid_encoding_2d, sinusoid_table_1d,
 };
 use cfi2p_model::weights::load_state_dict;
-use common::{assert_close, parity_file, sorted_rows};
 
 /// Float32 forward of one module against float32 PyTorch: a few ulps of accumulated rounding
 /// (the fixture README §9 measures ≤ 3e-6 × max between torch thread counts).
@@ -84,7 +83,7 @@ fn parity_sinkhorn_fine() {
     // the masked part stays at −1e6 up to its f32 resolution
     let out_m = out.clone().mask_where(finite.clone(), zero.clone());
     let exp_m = expected.clone().mask_where(finite, zero);
-    let d = common::diff(out_m, exp_m);
+    let d = diff(out_m, exp_m);
     assert!(d.max_abs <= 1.0, "sinkhorn_fine masked entries moved by {}", d.max_abs);
     assert_close("sinkhorn_fine/exp(out)", out.exp(), expected.exp(), ABS_TOL, REL_TOL);
 }

@@ -12,10 +12,10 @@
 use std::panic::{AssertUnwindSafe, catch_unwind};
 
 use burn::prelude::*;
-use burn::tensor::Distribution;
 use cfi2p_model::Backend;
-use cfi2p_model::coarse::{CoarseI2PConfig, CoarseInput};
-use cfi2p_model::fine::{Candidates, FineI2PConfig, FineInput, SamplingReplay};
+use cfi2p_model::coarse::CoarseInput;
+use cfi2p_model::fine::{Candidates, FineInput, SamplingReplay};
+use cfi2p_testkit::model::{random_fine_input, tiny_fine_config};
 
 /// f32 on two backends with different reduction orders, through 2 attention blocks, the
 /// point hierarchy and 10 Sinkhorn iterations: relative to each tensor's largest value.
@@ -60,34 +60,14 @@ fn max_rel(name: &str, cpu: Tensor<3>, gpu: Tensor<3>) {
 fn tiny_coarse_and_fine_forward_match_flex() {
     let Some(gpu) = wgpu_device() else { return };
     let cpu = Backend::Flex.device().unwrap();
-    let coarse = CoarseI2PConfig::tiny();
-    let config = FineI2PConfig::new()
-        .with_block(coarse.block.clone())
-        .with_coarse(coarse)
-        .with_linear_attention_num(1)
-        .with_la_head_num(2)
-        .with_num_ca_layer_fine(1)
-        .with_sinkhorn_iters(10)
-        .with_pt_sample_num(7)
-        .with_topk_proxy(2);
+    let config = tiny_fine_config();
     cpu.seed(7);
     let model_cpu = config.init(&cpu);
     let model_gpu = model_cpu.clone().to_device(&gpu);
 
-    let (h, w) = (config.coarse.image.image_h, config.coarse.image.image_w);
     let (ni, np) = (config.coarse.image.num_patches(), config.coarse.point.num_proxy);
-    let [b, n, m] = [2, 60, 20];
-    let pc = Tensor::<3>::random([b, 3, n], Distribution::Default, &cpu);
-    let idx: Vec<i32> = (0..b * n).map(|k| ((k % n) % m) as i32).collect();
-    let input_cpu = FineInput {
-        coarse: CoarseInput {
-            img: Tensor::<4>::random([b, 3, 4 * h, 4 * w], Distribution::Default, &cpu),
-            pc: pc.clone(),
-            node: pc.narrow(2, 0, m),
-            pt2node: Tensor::from_data(TensorData::new(idx, [b, n]), &cpu),
-        },
-        point_xy_float: Tensor::<3>::random([b, 2, n], Distribution::Uniform(0.0, 16.0), &cpu),
-    };
+    let b = 2;
+    let input_cpu = random_fine_input(&config, [b, 60, 20], &cpu);
     let to_gpu = |x: &FineInput| FineInput {
         coarse: CoarseInput {
             img: x.coarse.img.clone().to_device(&gpu),

@@ -8,11 +8,7 @@
 //! `CI=true`. Run with `cargo test --release -p cfi2p-supervision parity -- --nocapture` to see
 //! the measured errors.
 
-#[allow(dead_code)]
-#[path = "../../../tests/src/shared.rs"]
-mod shared;
-
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use burn::prelude::{Device, Tensor, TensorData};
 use cfi2p_supervision::{
@@ -20,66 +16,16 @@ use cfi2p_supervision::{
     PointAssignment, Reduction, coarse_matching_loss, fine_matching_loss, quantity_aware_targets,
     stack_gt_scores_c,
 };
-use safetensors::{Dtype, SafeTensors};
+use cfi2p_testkit::{Fixture, parity_dir};
 
 /// W^c: the bound. The ratios are the same f32 divisions as in the reference, so the
 /// measured error is expected to be 0.
 const COARSE_GT_ABS_TOL: f32 = 1e-6;
 /// Losses: f32 sums over 81×257 (or 101×193×66) entries in a different order than torch's.
 const LOSS_REL_TOL: f32 = 1e-5;
-/// Proxies in CFI2P (`num_proxy`).
-const NUM_SETS: usize = 256;
 
 // ------------------------------------------------------------------------------------------------
 // Fixture access
-
-fn parity_dir() -> Option<PathBuf> {
-    if let Some(dir) = std::env::var_os("CFI2P_PARITY_DIR") {
-        return Some(PathBuf::from(dir));
-    }
-    shared::shared_dir().map(|dir| dir.join("fixtures").join("parity"))
-}
-
-/// One safetensors file, read whole.
-struct Fixture {
-    path: PathBuf,
-    bytes: Vec<u8>,
-}
-
-impl Fixture {
-    fn open(dir: &Path, name: &str) -> Self {
-        let path = dir.join(name);
-        let bytes = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-        Self { path, bytes }
-    }
-
-    fn raw(&self, name: &str, dtype: Dtype) -> (Vec<u8>, Vec<usize>) {
-        let tensors = SafeTensors::deserialize(&self.bytes)
-            .unwrap_or_else(|e| panic!("{}: {e}", self.path.display()));
-        let view = tensors
-            .tensor(name)
-            .unwrap_or_else(|e| panic!("{}: `{name}`: {e}", self.path.display()));
-        assert_eq!(view.dtype(), dtype, "{}: `{name}` dtype", self.path.display());
-        (view.data().to_vec(), view.shape().to_vec())
-    }
-
-    fn f32s(&self, name: &str) -> (Vec<f32>, Vec<usize>) {
-        let (bytes, shape) = self.raw(name, Dtype::F32);
-        let values = bytes.chunks_exact(4).map(|b| f32::from_le_bytes(b.try_into().unwrap()));
-        (values.collect(), shape)
-    }
-
-    fn i64s(&self, name: &str) -> (Vec<i64>, Vec<usize>) {
-        let (bytes, shape) = self.raw(name, Dtype::I64);
-        let values = bytes.chunks_exact(8).map(|b| i64::from_le_bytes(b.try_into().unwrap()));
-        (values.collect(), shape)
-    }
-
-    fn bools(&self, name: &str) -> (Vec<bool>, Vec<usize>) {
-        let (bytes, shape) = self.raw(name, Dtype::U8);
-        (bytes.iter().map(|&b| b != 0).collect(), shape)
-    }
-}
 
 /// `(2, N)` channel-first coordinates → `N` pairs.
 fn pairs<T: Copy>(values: &[T], n: usize) -> Vec<[T; 2]> {
@@ -95,18 +41,49 @@ fn tensor3(values: Vec<f32>, shape: &[usize], device: &Device) -> Tensor<3> {
     Tensor::from_data(TensorData::new(values, [shape[0], shape[1], shape[2]]), device)
 }
 
-/// W^c of one sample from the fixture's arrays.
-fn coarse_from(
-    point_xy: &[i64],
-    pc_mask: &[bool],
-    pt2node: &[i64],
-    node2proxy: &[i64],
-) -> CoarseTargets {
-    let n = pc_mask.len();
-    let assignment = PointAssignment::from_nodes(pt2node, node2proxy, NUM_SETS).unwrap();
-    let xy = pairs(point_xy, n);
-    let input = CoarseInput::new(&assignment, &xy, pc_mask);
-    quantity_aware_targets(&PatchGrid::KITTI, &input, Aggregation::Min).unwrap()
+/// The sizes a fixture set implies: its 1/4-scale grid (the image size over 4) cut into as many
+/// patches as W^c has real rows, and the number of sets (W^c's real columns).
+#[derive(Debug, Clone, Copy)]
+struct Layout {
+    grid: PatchGrid,
+    num_sets: usize,
+}
+
+impl Layout {
+    /// From the image's `[.., H, W]` shape and W^c's `[.., I + 1, P + 1]` shape.
+    fn of(img_shape: &[usize], wc_shape: &[usize]) -> Self {
+        let (h, w) = (img_shape[img_shape.len() - 2] / 4, img_shape[img_shape.len() - 1] / 4);
+        let (patches, sets) = (wc_shape[wc_shape.len() - 2] - 1, wc_shape[wc_shape.len() - 1] - 1);
+        let patch_size = ((h * w / patches) as f64).sqrt().round() as usize;
+        assert_eq!((h / patch_size) * (w / patch_size), patches, "{h}×{w} grid, {patches} patches");
+        Self { grid: PatchGrid { width: w, height: h, patch_size }, num_sets: sets }
+    }
+
+    /// W^c of one sample from the fixture's arrays.
+    fn coarse(
+        &self,
+        point_xy: &[i64],
+        pc_mask: &[bool],
+        pt2node: &[i64],
+        node2proxy: &[i64],
+    ) -> CoarseTargets {
+        let n = pc_mask.len();
+        let assignment = PointAssignment::from_nodes(pt2node, node2proxy, self.num_sets).unwrap();
+        let xy = pairs(point_xy, n);
+        let input = CoarseInput::new(&assignment, &xy, pc_mask);
+        quantity_aware_targets(&self.grid, &input, Aggregation::Min).unwrap()
+    }
+
+    /// Entries of one sample's W^c and `num_map`.
+    fn per_sample(&self) -> (usize, usize) {
+        let patches = self.grid.num_patches();
+        ((patches + 1) * (self.num_sets + 1), patches * self.num_sets)
+    }
+}
+
+/// `(B, n)` rows of a batched fixture array: `values[b·n..(b + 1)·n]`.
+fn row<T>(values: &[T], b: usize, n: usize) -> &[T] {
+    &values[b * n..(b + 1) * n]
 }
 
 fn assert_coarse_equal(label: &str, ours: &CoarseTargets, gt: &[f32], num_map: &[f32]) {
@@ -186,12 +163,14 @@ fn parity_coarse_targets_eval_sample() {
     let (pc_mask, _) = sample.bools("pc_mask");
     let (pt2node, _) = sample.i64s("pt2node");
     let (node2proxy, _) = coarse.i64s("node2proxy");
-    let ours = coarse_from(&point_xy, &pc_mask, &pt2node, &node2proxy);
-    let (gt, shape) = coarse.f32s("scores_gt");
-    assert_eq!(shape, [81, 257]);
+    let (gt, _) = coarse.f32s("scores_gt");
+    let layout = eval_layout(&dir);
+    let ours = layout.coarse(&point_xy, &pc_mask, &pt2node, &node2proxy);
     let (num_map, _) = coarse.f32s("num_map");
     assert_coarse_equal("eval W^c", &ours, &gt, &num_map);
-    assert_eq!(ours.num_map().iter().sum::<u32>(), 5372); // every in-picture point counted once
+    // every in-picture point counted once, whatever the fixture set
+    let in_picture = pc_mask.iter().filter(|&&m| m).count();
+    assert_eq!(ours.num_map().iter().sum::<u32>() as usize, in_picture);
 }
 
 #[test]
@@ -201,30 +180,26 @@ fn parity_coarse_targets_train_batch() {
     let (point_xy, _) = grads.i64s("batch/point_xy");
     let (pc_mask, shape) = grads.bools("batch/pc_mask");
     let (pt2node, _) = grads.i64s("batch/pt2node");
-    let (node2proxy, _) = grads.i64s("coarse/node2proxy");
+    let (node2proxy, nodes_shape) = grads.i64s("coarse/node2proxy");
     let (gt, _) = grads.f32s("coarse/scores_gt");
     let (num_map, _) = grads.f32s("coarse/num_map");
     let (b_idx, _) = grads.i64s("fine/b_idx");
     let (n_idx, _) = grads.i64s("fine/n_idx");
-    let (batch_size, n) = (shape[0], shape[1]);
-    let (wc, nm) = (81 * 257, 80 * 256);
+    let layout = train_layout(&grads);
+    let (batch_size, n, m) = (shape[0], shape[1], nodes_shape[1]);
+    let (wc, nm) = layout.per_sample();
     let mut candidates = Vec::new();
     for b in 0..batch_size {
-        let ours = coarse_from(
-            &point_xy[b * 2 * n..(b + 1) * 2 * n],
-            &pc_mask[b * n..(b + 1) * n],
-            &pt2node[b * n..(b + 1) * n],
-            &node2proxy[b * 1280..(b + 1) * 1280],
+        let ours = layout.coarse(
+            row(&point_xy, b, 2 * n),
+            row(&pc_mask, b, n),
+            row(&pt2node, b, n),
+            row(&node2proxy, b, m),
         );
         let label = format!("train W^c sample {b}");
-        assert_coarse_equal(
-            &label,
-            &ours,
-            &gt[b * wc..(b + 1) * wc],
-            &num_map[b * nm..(b + 1) * nm],
-        );
+        assert_coarse_equal(&label, &ours, row(&gt, b, wc), row(&num_map, b, nm));
         let sets = ours.candidate_set_masks();
-        candidates.extend((0..NUM_SETS).filter(|&j| sets[j]).map(|j| (b as i64, j as i64)));
+        candidates.extend((0..layout.num_sets).filter(|&j| sets[j]).map(|j| (b as i64, j as i64)));
     }
     // GT-guided training candidates (spec §2.6(f)) in `torch.where` order
     let reference: Vec<(i64, i64)> = b_idx.iter().copied().zip(n_idx.iter().copied()).collect();
@@ -254,17 +229,18 @@ fn parity_coarse_loss() {
     let (log_ot, shape) = grads.f32s("coarse/coarse_log_ot");
     let (reference, _) = grads.f32s("coarse/loss");
     let (point_xy, _) = grads.i64s("batch/point_xy");
-    let (pc_mask, _) = grads.bools("batch/pc_mask");
+    let (pc_mask, mask_shape) = grads.bools("batch/pc_mask");
     let (pt2node, _) = grads.i64s("batch/pt2node");
-    let (node2proxy, _) = grads.i64s("coarse/node2proxy");
-    let n = 40960;
-    let targets: Vec<CoarseTargets> = (0..2)
+    let (node2proxy, nodes_shape) = grads.i64s("coarse/node2proxy");
+    let layout = train_layout(&grads);
+    let (batch_size, n, m) = (mask_shape[0], mask_shape[1], nodes_shape[1]);
+    let targets: Vec<CoarseTargets> = (0..batch_size)
         .map(|b| {
-            coarse_from(
-                &point_xy[b * 2 * n..(b + 1) * 2 * n],
-                &pc_mask[b * n..(b + 1) * n],
-                &pt2node[b * n..(b + 1) * n],
-                &node2proxy[b * 1280..(b + 1) * 1280],
+            layout.coarse(
+                row(&point_xy, b, 2 * n),
+                row(&pc_mask, b, n),
+                row(&pt2node, b, n),
+                row(&node2proxy, b, m),
             )
         })
         .collect();
@@ -273,23 +249,37 @@ fn parity_coarse_loss() {
     let loss = coarse_matching_loss(log_assign.clone(), gt, Reduction::Mean).unwrap();
     assert_loss_close("train L_c (B = 2)", loss.clone().into_scalar::<f32>(), reference[0]);
     let grad = log_assign.grad(&loss.backward()).expect("gradient reaches the log-assignment");
-    assert_eq!(grad.dims(), [2, 81, 257]);
+    assert_eq!(grad.dims(), [shape[0], shape[1], shape[2]]);
 }
 
 // ------------------------------------------------------------------------------------------------
 // Fine
 
 /// The eval candidates: pixels as recorded, and re-derived from `top3_used` (spec §2.6(h)).
-fn eval_fine_inputs(fine: &Fixture) -> (Vec<[i64; 2]>, usize) {
+/// The evaluation sample's layout (`sample.safetensors` with `coarse.safetensors`' W^c).
+fn eval_layout(dir: &Path) -> Layout {
+    let sample = Fixture::open(dir, "sample.safetensors");
+    let coarse = Fixture::open(dir, "coarse.safetensors");
+    Layout::of(&sample.shape("img"), &coarse.shape("scores_gt"))
+}
+
+/// The training batch's layout.
+fn train_layout(grads: &Fixture) -> Layout {
+    Layout::of(&grads.shape("batch/img_u8"), &grads.shape("coarse/scores_gt"))
+}
+
+/// The pixels of each candidate's `[L, k]` patches, in the fixture's order.
+fn patch_pixels(grid: &PatchGrid, patches: &[i64], shape: &[usize]) -> Vec<[i64; 2]> {
+    patches.chunks(shape[1]).flat_map(|p| grid.patch_pixels_xy(p).unwrap()).collect()
+}
+
+fn eval_fine_inputs(dir: &Path, fine: &Fixture) -> (Vec<[i64; 2]>, usize) {
     let (pixel_xy, shape) = fine.i64s("sampled_pixel_xy");
     let (num_candidates, m) = (shape[0], shape[2]);
     let recorded: Vec<[i64; 2]> =
         (0..num_candidates).flat_map(|l| pairs(&pixel_xy[l * 2 * m..(l + 1) * 2 * m], m)).collect();
-    let (top3_used, _) = fine.i64s("top3_used");
-    let derived: Vec<[i64; 2]> = top3_used
-        .chunks(3)
-        .flat_map(|patches| PatchGrid::KITTI.patch_pixels_xy(patches).unwrap())
-        .collect();
+    let (top3_used, top_shape) = fine.i64s("top3_used");
+    let derived = patch_pixels(&eval_layout(dir).grid, &top3_used, &top_shape);
     assert_eq!(derived, recorded, "pixels from top3_used");
     (recorded, num_candidates)
 }
@@ -298,7 +288,7 @@ fn eval_fine_inputs(fine: &Fixture) -> (Vec<[i64; 2]>, usize) {
 fn parity_fine_targets_eval() {
     let Some(dir) = parity_dir() else { return };
     let fine = Fixture::open(&dir, "fine.safetensors");
-    let (pixel_xy, num_candidates) = eval_fine_inputs(&fine);
+    let (pixel_xy, num_candidates) = eval_fine_inputs(&dir, &fine);
     let (gt, shape) = fine.bools("fine_gt_u8");
     let config = FineTargetConfig::default();
     let ours = fine_from_fixture(&fine, "", &pixel_xy, num_candidates, &config, None);
@@ -336,10 +326,7 @@ fn parity_fine_targets_train() {
     let grads = Fixture::open(&dir, "grads.safetensors");
     let (top3_used, shape) = grads.i64s("fine/top3_used");
     let num_candidates = shape[0];
-    let pixel_xy: Vec<[i64; 2]> = top3_used
-        .chunks(3)
-        .flat_map(|patches| PatchGrid::KITTI.patch_pixels_xy(patches).unwrap())
-        .collect();
+    let pixel_xy = patch_pixels(&train_layout(&grads).grid, &top3_used, &shape);
     let (gt, shape) = grads.bools("fine/fine_gt_u8");
     let ours = fine_from_fixture(
         &grads,
@@ -357,7 +344,7 @@ fn parity_fine_loss() {
     let Some(dir) = parity_dir() else { return };
     let device = Device::flex().autodiff();
     let fine = Fixture::open(&dir, "fine.safetensors");
-    let (pixel_xy, num_candidates) = eval_fine_inputs(&fine);
+    let (pixel_xy, num_candidates) = eval_fine_inputs(&dir, &fine);
     let ours =
         fine_from_fixture(&fine, "", &pixel_xy, num_candidates, &FineTargetConfig::default(), None);
     let (log_ot, shape) = fine.f32s("fine_log_ot");

@@ -139,12 +139,12 @@ mod tests {
         PinholeCamera::new(88.4, 88.4, 62.7, 19.9)
     }
 
+    /// The GT pose, points in the perturbed frame, and their exact projections.
+    type Scene = (Rigid3<Perturbed, Camera>, Vec<[f32; 3]>, Vec<[f64; 2]>);
+
     /// `n` points in front of the camera, 5–40 m deep and inside the grid, in a perturbed frame
-    /// 70° of yaw and 6.3 m away; the GT pose and the exact projections.
-    fn scene(
-        rng: &mut impl Rng,
-        n: usize,
-    ) -> (Rigid3<Perturbed, Camera>, Vec<[f32; 3]>, Vec<[f64; 2]>) {
+    /// 70° of yaw and 6.3 m away.
+    fn scene(rng: &mut impl Rng, n: usize) -> Scene {
         let k = camera();
         let perturbation: Rigid3<Camera, Perturbed> = Rigid3::new(
             cfi2p_geometry::transform::rotation_y(70f64.to_radians()),

@@ -112,13 +112,17 @@ impl Cfi2pBatcher {
         let node2proxy = node_to_proxy(&sample.pcd_nodes, self.num_proxy);
         let pt2node: Vec<i64> = sample.pcd_node_indices.iter().map(|&i| i as i64).collect();
         let assignment = PointAssignment::from_nodes(&pt2node, &node2proxy, self.num_proxy)
-            .map_err(|e| TrainError::Supervision(format!("sample {:?}: {e}", sample.id)))?;
+            .map_err(|source| TrainError::SampleSupervision {
+                sample: format!("{:?}", sample.id),
+                source,
+            })?;
         let (centres, centre_masks) = proxy_centres(sample, self.num_proxy, &self.grid);
         let input = TargetInput::new(&assignment, &sample.pcd_pixels, &sample.pcd_masks)
             .with_point_xy_float(&sample.pcd_pixels_float)
             .with_set_centers(SetCenters { xy: &centres, in_picture_masks: &centre_masks });
-        let targets = coarse_targets(&self.grid, &input, &self.coarse)
-            .map_err(|e| TrainError::Supervision(format!("sample {:?}: {e}", sample.id)))?;
+        let targets = coarse_targets(&self.grid, &input, &self.coarse).map_err(|source| {
+            TrainError::SampleSupervision { sample: format!("{:?}", sample.id), source }
+        })?;
         Ok((targets, node2proxy))
     }
 
@@ -128,9 +132,9 @@ impl Cfi2pBatcher {
         samples: Vec<Sample>,
         device: &Device,
     ) -> Result<TrainBatch, TrainError> {
-        let collated = SampleBatch::collate(&samples).map_err(TrainError::Data)?;
+        let collated = SampleBatch::collate(&samples)?;
         if let Some(s) = samples.iter().find(|s| s.num_nodes() < self.num_proxy) {
-            return Err(TrainError::Supervision(format!(
+            return Err(TrainError::Batch(format!(
                 "sample {:?} has {} nodes, fewer than the model's {} proxies",
                 s.id,
                 s.num_nodes(),
@@ -161,10 +165,8 @@ impl Cfi2pBatcher {
             },
             point_xy_float: f3(collated.point_xy_float, [b, 2, n]),
         };
-        let gt_scores_c = stack_gt_scores_c(&targets, device)
-            .map_err(|e| TrainError::Supervision(e.to_string()))?;
-        let num_map =
-            stack_num_maps(&targets, device).map_err(|e| TrainError::Supervision(e.to_string()))?;
+        let gt_scores_c = stack_gt_scores_c(&targets, device)?;
+        let num_map = stack_num_maps(&targets, device)?;
         Ok(TrainBatch { input, gt_scores_c, num_map, node2proxy, targets, samples })
     }
 }
@@ -204,9 +206,25 @@ mod tests {
         assert_eq!(batch.num_map.dims(), [2, ni, np]);
         assert_eq!(batch.input.coarse.img.dims(), [2, 3, 64, 256]);
         assert_eq!(batch.input.coarse.pc.dims(), [2, 3, 4096]);
-        // W^c rows sum to 1 except the dustbin row: every patch distributes its mass
+        // W^c entries lie in [0, 1], and each patch's dustbin holds the share of its points
+        // that fall in no set (1 − Σ_j n_pj / |patch|; 1 for an empty patch)
         let w = batch.gt_scores_c.clone().into_data().try_to_vec::<f32>().unwrap();
         assert!(w.iter().all(|v| (0.0..=1.0).contains(v)));
+        let counts =
+            batch.num_map.clone().into_data().convert::<f32>().try_to_vec::<f32>().unwrap();
+        for b in 0..2 {
+            for p in 0..ni {
+                let row = &counts[(b * ni + p) * np..(b * ni + p + 1) * np];
+                let in_patch: f32 = row.iter().sum();
+                let sizes = batch.targets[b].patch_sizes()[p] as f32;
+                let expected = if sizes == 0.0 { 1.0 } else { 1.0 - in_patch / sizes };
+                let dustbin = w[(b * (ni + 1) + p) * (np + 1) + np];
+                assert!(
+                    (dustbin - expected).abs() < 1e-5,
+                    "sample {b} patch {p}: {dustbin} vs {expected}"
+                );
+            }
+        }
         assert!(batch.targets.iter().all(|t| t.candidate_set_masks().iter().any(|&c| c)));
         // the CPU node → proxy map is the model's
         device.seed(1);

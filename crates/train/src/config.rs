@@ -226,6 +226,21 @@ pub struct StageConfig {
     /// `registration.png` (RR, IR, median RTE / RRE against training wall time).
     #[serde(default)]
     pub eval_every_steps: Option<usize>,
+    /// Which checkpoint `best.json` names (what evaluation and the fine stage load).
+    #[serde(default)]
+    pub best: BestCheckpoint,
+}
+
+/// What `best.json` of a stage points at.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum BestCheckpoint {
+    /// The lowest validation loss (the released scripts).
+    #[default]
+    ValLoss,
+    /// The last validated one: for a fine stage validated on predicted candidates, whose loss
+    /// can favour an untrained head that sends everything to the dustbins.
+    Last,
 }
 
 /// `[train]`: the seed and both stages.
@@ -253,6 +268,7 @@ impl Default for TrainSection {
                 max_steps: None,
                 checkpoint_every_steps: None,
                 eval_every_steps: None,
+                best: BestCheckpoint::ValLoss,
             },
             fine: StageConfig {
                 epochs: 5,
@@ -263,6 +279,7 @@ impl Default for TrainSection {
                 max_steps: None,
                 checkpoint_every_steps: None,
                 eval_every_steps: None,
+                best: BestCheckpoint::ValLoss,
             },
         }
     }

@@ -10,10 +10,27 @@ pub enum TrainError {
     Config(#[from] crate::config::ConfigError),
     /// The dataset failed (missing file, bad sample, ragged batch).
     #[error("data: {0}")]
-    Data(cfi2p_data::DataError),
+    Data(#[from] cfi2p_data::DataError),
     /// The targets or losses could not be computed.
     #[error("supervision: {0}")]
-    Supervision(String),
+    Supervision(#[from] cfi2p_supervision::SupervisionError),
+    /// The targets of one sample could not be computed.
+    #[error("supervision of sample {sample}: {source}")]
+    SampleSupervision {
+        /// The sample's id.
+        sample: String,
+        /// The cause.
+        source: cfi2p_supervision::SupervisionError,
+    },
+    /// A batch the model cannot take (fewer nodes than proxies, inconsistent maps).
+    #[error("batch: {0}")]
+    Batch(String),
+    /// A metric or pose summary could not be computed.
+    #[error("metrics: {0}")]
+    Geometry(#[from] cfi2p_geometry::GeometryError),
+    /// The compute backend is unavailable.
+    #[error("backend: {0}")]
+    Backend(#[from] cfi2p_model::backend::BackendError),
     /// A checkpoint is missing, incomplete or of another architecture.
     #[error("checkpoint {path}: {message}")]
     Checkpoint {

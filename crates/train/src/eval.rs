@@ -195,8 +195,7 @@ fn evaluate_pair(
         .tau_d_px
         .iter()
         .map(|&t| inlier_ratio(&pred, &gt, t))
-        .collect::<std::result::Result<Vec<_>, _>>()
-        .map_err(|e| TrainError::Other(e.to_string()))?;
+        .collect::<std::result::Result<Vec<_>, _>>()?;
     let t2 = Instant::now();
     let solved = solve_pnp_ransac_f32(&ex.pts3d, &ex.pts2d, &sample.intrinsics, ransac);
     let pnp_ms = t2.elapsed().as_secs_f64() * 1e3;
@@ -236,7 +235,7 @@ pub fn evaluate(
     config: &ExperimentConfig,
     options: &EvalOptions,
 ) -> Result<(EvalSummary, Vec<PairResult>)> {
-    let device = options.backend.device().map_err(|e| TrainError::Other(e.to_string()))?;
+    let device = options.backend.device()?;
     let model = load_fine(config, options.checkpoint.as_deref(), &device)?.valid();
     let split: Split = config.evaluation.split.into();
     let dataset = open_split(config, split)?;
@@ -318,8 +317,7 @@ pub fn evaluate_model(
         .iter()
         .map(|p| PairRecord { inlier_ratios: p.inlier_ratios.clone(), errors: p.errors })
         .collect();
-    let metrics = RegistrationSummary::from_pairs(&records, thresholds)
-        .map_err(|e| TrainError::Other(e.to_string()))?;
+    let metrics = RegistrationSummary::from_pairs(&records, thresholds)?;
     let mean = |f: fn(&PairResult) -> f64| pairs.iter().map(f).sum::<f64>() / n as f64;
     let timing = Timing {
         data_ms: mean(|p| p.data_ms),
@@ -329,7 +327,7 @@ pub fn evaluate_model(
     };
     let pose_summary = |f: fn(&PairResult) -> Option<PoseErrors>| {
         PoseSummary::from_errors(&pairs.iter().map(f).collect::<Vec<_>>(), thresholds)
-            .map_err(|e| TrainError::Other(e.to_string()))
+            .map_err(TrainError::from)
     };
     let baselines = Baselines {
         no_motion: pose_summary(|p| Some(p.no_motion))?,

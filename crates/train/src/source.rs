@@ -49,7 +49,7 @@ impl SampleSource {
         let frame = match cached {
             Some(frame) => frame,
             None => {
-                let frame = Arc::new(d.frame(index).map_err(TrainError::Data)?.camera_frame(index));
+                let frame = Arc::new(d.camera_frame(index).map_err(TrainError::Data)?);
                 self.frames.lock().expect("frame cache").insert(index, frame.clone());
                 frame
             }

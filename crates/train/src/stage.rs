@@ -41,7 +41,7 @@ pub fn coarse_loss(
     let out = model.forward(batch.input.coarse.clone());
     let n2p = host_i64(out.node2proxy);
     if n2p != batch.node2proxy.concat() {
-        return Err(TrainError::Supervision(
+        return Err(TrainError::Batch(
             "the model's node → proxy map differs from the targets' (ties between proxies?)".into(),
         ));
     }
@@ -50,7 +50,7 @@ pub fn coarse_loss(
         batch.gt_scores_c.clone(),
         supervision.loss.coarse_reduction,
     )
-    .map_err(|e| TrainError::Supervision(e.to_string()))
+    .map_err(TrainError::from)
 }
 
 /// The fine loss of a batch and its number of candidates `L`. Training (`guided`) uses the
@@ -75,7 +75,7 @@ pub fn fine_loss(
     let l = targets.num_candidates();
     let loss = FineMatchingLoss::new(supervision.loss.fine_reduction);
     let pair = targets.gt_scores_tensor(&device).map(|gt| (out.fine_log_assign, gt));
-    let value = loss.forward(pair, &device).map_err(|e| TrainError::Supervision(e.to_string()))?;
+    let value = loss.forward(pair, &device)?;
     Ok((value, l))
 }
 
@@ -126,6 +126,5 @@ pub fn fine_targets(
             point_depths: Some(depths),
         })
         .collect();
-    FineTargets::from_candidates(m, n, &inputs, &supervision.fine)
-        .map_err(|e| TrainError::Supervision(e.to_string()))
+    FineTargets::from_candidates(m, n, &inputs, &supervision.fine).map_err(TrainError::from)
 }

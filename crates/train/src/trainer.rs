@@ -32,7 +32,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::batch::{Cfi2pBatcher, TrainBatch};
 use crate::checkpoint::{self, BEST, LAST, LoopState};
-use crate::config::{ExperimentConfig, OptimizerConfig, StageConfig, StepLrConfig};
+use crate::config::{BestCheckpoint, ExperimentConfig, OptimizerConfig, StageConfig, StepLrConfig};
 use crate::error::{Result, TrainError};
 use crate::eval::{EvalRun, evaluate_model};
 use crate::report::{
@@ -179,9 +179,12 @@ pub fn batcher(config: &ExperimentConfig) -> Result<Cfi2pBatcher> {
     })
 }
 
-/// Opens a split of the experiment's dataset.
+/// Opens a split of the experiment's dataset, printing what it holds (samples kept, and any
+/// rejected by the screening with the reason) so that no skipped sample goes unreported.
 pub fn open_split(config: &ExperimentConfig, split: Split) -> Result<Dataset> {
-    Dataset::open(&config.data, split).map(|(d, _)| d).map_err(TrainError::Data)
+    let (dataset, summary) = Dataset::open(&config.data, split)?;
+    eprintln!("{split:?} split: {} samples ({summary})", dataset.len());
+    Ok(dataset)
 }
 
 /// Opens a split with the synthetic-frame cache ([`SampleSource`]).
@@ -247,7 +250,7 @@ pub fn train_coarse(
 ) -> Result<StageOutcome> {
     let config = open_run(run_dir)?;
     let model_cfg = config.model_config().map_err(TrainError::Other)?.coarse;
-    let device = backend.device().map_err(|e| TrainError::Other(e.to_string()))?.autodiff();
+    let device = backend.device()?.autodiff();
     let init = |c: &CoarseI2PConfig| {
         device.seed(config.train.seed);
         c.init(&device)
@@ -264,7 +267,7 @@ pub fn train_fine(
 ) -> Result<StageOutcome> {
     let config = open_run(run_dir)?;
     let model_cfg = config.model_config().map_err(TrainError::Other)?;
-    let device = backend.device().map_err(|e| TrainError::Other(e.to_string()))?.autodiff();
+    let device = backend.device()?.autodiff();
     let coarse_dir = run_dir.join(StageKind::Coarse.name());
     let init = |c: &FineI2PConfig| {
         device.seed(config.train.seed);
@@ -636,10 +639,11 @@ fn run_stage<M: Trainable>(
                 run.record(&state, epoch, Line::Val { loss: val, empty })?;
                 outcome.val_losses.push((state.step, val));
                 state.val_loss = val;
-                better = match (val, state.best_val) {
-                    (Some(v), Some((_, b))) => v < b,
-                    (Some(_), None) => true,
-                    (None, _) => false,
+                better = match (stage.best, val, state.best_val) {
+                    (BestCheckpoint::Last, _, _) => true,
+                    (_, Some(v), Some((_, b))) => v < b,
+                    (_, Some(_), None) => true,
+                    (_, None, _) => false,
                 };
                 if better {
                     state.best_val = val.map(|v| (state.step, v));

@@ -1,6 +1,6 @@
 //! Pose-problem sets in the format of `shared/fixtures/pnp` (`problems.json` manifest +
 //! `problems.bin` point data), the result records written for them, and the per-group summary
-//! used by `cfi2p-pnp` and the solver acceptance test.
+//! used by the `pnp` example and the solver acceptance test.
 //!
 //! `problems.bin`, little-endian, per problem at `byte_offset`: world n×3 f32, pixels n×2 f32,
 //! inlier n u8 (1 = true match), zero padding to a multiple of 4 bytes.

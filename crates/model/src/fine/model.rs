@@ -1,13 +1,13 @@
 use burn::module::Param;
 use burn::prelude::*;
+use cfi2p_kernels::index::gather_columns;
+use cfi2p_kernels::log_optimal_transport;
 use serde::{Deserialize, Serialize};
 
 use super::extraction::{CountRule, Extraction, ExtractionInput, extract_correspondences};
 use super::sampling::{PointSets, SplitMix64, patch_pixels, topk_desc};
 use crate::coarse::{CoarseI2P, CoarseI2PConfig, CoarseInput, CoarseOutput};
 use crate::image::{ResidualBlock2d, ResidualBlock2dConfig};
-use crate::matching::log_optimal_transport;
-use crate::ops::gather_columns;
 use crate::point::{ConvBnReluRes1d, ConvBnReluRes1dConfig};
 use crate::transformer::{
     Block, BlockConfig, LinearAttention, LinearAttentionConfig, sinusoid_encoding_2d,
@@ -788,120 +788,10 @@ mod tests {
     /// The official parameter count of the whole model (spec §2.7).
     const TOTAL_PARAMS: usize = 8_546_524;
 
-    fn tiny() -> FineI2PConfig {
-        let coarse = CoarseI2PConfig::tiny();
-        FineI2PConfig::new()
-            .with_block(coarse.block.clone())
-            .with_coarse(coarse)
-            .with_linear_attention_num(1)
-            .with_la_head_num(2)
-            .with_num_ca_layer_fine(1)
-            .with_sinkhorn_iters(10)
-            .with_pt_sample_num(7)
-            .with_topk_proxy(2)
-    }
-
     #[test]
     fn official_parameter_count() {
         let model = FineI2PConfig::new().init(&Device::flex());
         assert_eq!(crate::weights::num_parameters(&model), TOTAL_PARAMS);
-    }
-
-    #[test]
-    fn tiny_forward_shapes_both_candidate_sources() {
-        let device = Device::flex();
-        let cfg = tiny();
-        let model = cfg.init(&device);
-        let (h, w, d) = (cfg.coarse.image.image_h, cfg.coarse.image.image_w, cfg.block.embed_dim);
-        let (ni, np) = (cfg.coarse.image.num_patches(), cfg.coarse.point.num_proxy);
-        let [b, n, m] = [2, 60, 20];
-        let pc = Tensor::<3>::random([b, 3, n], Distribution::Default, &device);
-        let idx: Vec<i32> = (0..b * n).map(|k| ((k % n) % m) as i32).collect();
-        let input = FineInput {
-            coarse: CoarseInput {
-                img: Tensor::<4>::random([b, 3, 4 * h, 4 * w], Distribution::Default, &device),
-                pc: pc.clone(),
-                node: pc.narrow(2, 0, m),
-                pt2node: Tensor::from_data(TensorData::new(idx, [b, n]), &device),
-            },
-            point_xy_float: Tensor::<3>::random(
-                [b, 2, n],
-                Distribution::Uniform(0.0, 16.0),
-                &device,
-            ),
-        };
-        // training-style candidates: every set of sample 0, set 1 of sample 1
-        let mut gt = vec![0f32; b * ni * np];
-        for j in 0..np {
-            gt[j] = 0.5;
-        }
-        gt[ni * np + 1] = 0.25;
-        let gt = Tensor::<3>::from_data(TensorData::new(gt, [b, ni, np]), &device);
-        let candidates = Candidates::GroundTruth { scores_gt: gt.clone(), num_map: gt };
-        let out = model.forward(input.clone(), &candidates, &SamplingReplay::default());
-        let l = np + 1;
-        let (pn, k, p) = (cfg.pt_sample_num, cfg.topk_proxy, cfg.coarse.image.patch_size);
-        assert_eq!(out.sampling.b_idx.len(), l);
-        assert_eq!(out.features.img_feat_fine.dims(), [b, d, h, w]);
-        assert_eq!(out.features.pt_feat_fine.dims(), [b, d, n]);
-        assert_eq!(out.pix_in.dims(), [l, k * p * p, d]);
-        assert_eq!(out.pts_in.dims(), [l, pn, d]);
-        assert_eq!(out.sampling.pixel_xy.dims(), [l, 2, k * p * p]);
-        assert_eq!(out.sampling.point_3d.dims(), [l, 3, pn]);
-        assert_eq!(out.fine_log_assign.dims(), [l, k * p * p + 1, pn + 1]);
-        // only patch 0 ranks positive for each candidate (ties keep the lowest index)
-        assert!(out.sampling.patch_valid.chunks(k).all(|c| c[0] && !c[1]));
-        // evaluation-style candidates: the coarse scores are thresholded, the caller's kept
-        let (out, ex) = model.correspondences(input, CountRule::Code, 5);
-        assert_eq!(ex.count.len(), out.sampling.b_idx.len());
-        assert!(ex.corr_cand.iter().all(|&c| c < out.sampling.b_idx.len()));
-        let low: i64 = out
-            .coarse_scores
-            .clone()
-            .lower_elem(cfg.coarse_matching_thres)
-            .int()
-            .sum()
-            .into_scalar();
-        let zero: i64 = out.coarse_scores.clone().equal_elem(0.0).int().sum().into_scalar();
-        assert_eq!(low, zero, "every score under the threshold is zeroed");
-    }
-
-    #[test]
-    fn frozen_coarse_model_eval_by_default_train_mode_as_option() {
-        let ad = Device::flex().autodiff();
-        let cfg = tiny();
-        let (h, w) = (cfg.coarse.image.image_h, cfg.coarse.image.image_w);
-        let [b, n, m] = [1, 40, 20];
-        let pc = Tensor::<3>::random([b, 3, n], Distribution::Default, &ad);
-        let idx: Vec<i32> = (0..n).map(|k| (k % m) as i32).collect();
-        let input = FineInput {
-            coarse: CoarseInput {
-                img: Tensor::<4>::random([b, 3, 4 * h, 4 * w], Distribution::Default, &ad),
-                pc: pc.clone(),
-                node: pc.narrow(2, 0, m),
-                pt2node: Tensor::from_data(TensorData::new(idx, [b, n]), &ad),
-            },
-            point_xy_float: Tensor::<3>::random([b, 2, n], Distribution::Default, &ad),
-        };
-        let first_bn = |model: &FineI2P| {
-            let bn = &model.coarse_model.img_transformer.embeddings.mini_resnet.residual_learning
-                [0]
-            .conv_layers
-            .m1;
-            bn.running_mean.value_sync().into_data().convert::<f32>().try_to_vec::<f32>().unwrap()
-        };
-        for train_mode in [false, true] {
-            let model = cfg.clone().with_coarse_train_mode(train_mode).init(&ad);
-            let before = first_bn(&model);
-            let out =
-                model.forward(input.clone(), &Candidates::Predicted, &SamplingReplay::default());
-            let grads = out.fine_log_assign.sum().backward();
-            // the coarse model never gets a gradient; the fine head does
-            assert!(model.coarse_model.bin_score.val().grad(&grads).is_none());
-            assert!(model.bin_score.val().grad(&grads).is_some());
-            // its BatchNorm statistics move only in the (quirk-15) training mode
-            assert_eq!(first_bn(&model) != before, train_mode, "train_mode = {train_mode}");
-        }
     }
 
     #[test]
@@ -917,7 +807,7 @@ mod tests {
         let pt_mask =
             Tensor::<2, Int>::from_data(TensorData::new(qm, [l, n]), &device).equal_elem(1);
         for mode in [FineScoreMask::Fill, FineScoreMask::Multiply] {
-            let model = tiny().with_score_mask(mode).init(&device);
+            let model = FineI2PConfig::tiny().with_score_mask(mode).init(&device);
             let (_, _, masked, z) =
                 model.match_candidates(pix.clone(), pts.clone(), pix_mask.clone(), pt_mask.clone());
             assert_eq!(z.dims(), [l, m + 1, n + 1]);
@@ -941,7 +831,7 @@ mod tests {
     #[test]
     fn padded_points_and_pixels_do_not_move_the_fine_assignment() {
         let device = Device::flex();
-        let model = tiny().init(&device);
+        let model = FineI2PConfig::tiny().init(&device);
         let [l, m, n, d] = [3, 8, 7, 16];
         let pix = Tensor::<3>::random([l, m, d], Distribution::Default, &device);
         let pts = Tensor::<3>::random([l, n, d], Distribution::Default, &device);

@@ -2,7 +2,9 @@ use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{BatchNorm, BatchNormConfig, PaddingConfig2d};
 use burn::prelude::*;
 
-use crate::ops::{batch_norm, conv2d, leaky_relu};
+use cfi2p_kernels::{conv2d, leaky_relu};
+
+use crate::ops::batch_norm;
 
 /// LeakyReLU slope used by every residual block of the reference.
 pub const LEAKY_SLOPE: f64 = 0.2;

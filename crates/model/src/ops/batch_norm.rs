@@ -20,13 +20,7 @@ pub fn batch_norm<const D: usize>(bn: &BatchNorm, x: Tensor<D>) -> Tensor<D> {
     let dims = x.dims();
     let channels = dims[1];
     let n = (dims.iter().product::<usize>() / channels.max(1)) as f64;
-    let (gamma, beta) = (bn.gamma.val(), bn.beta.val());
-    #[cfg(feature = "flex")]
-    let out = super::flex_autodiff::batch_norm_train(&x, &gamma, &beta, bn.epsilon);
-    #[cfg(not(feature = "flex"))]
-    let out = None;
-    let out =
-        out.unwrap_or_else(|| burn::tensor::module::batch_norm_train(x, gamma, beta, bn.epsilon));
+    let out = cfi2p_kernels::batch_norm_train(x, bn.gamma.val(), bn.beta.val(), bn.epsilon);
     let device = out.output.device();
     let unbiased = if n > 1.0 { n / (n - 1.0) } else { 1.0 };
     let momentum = bn.momentum;

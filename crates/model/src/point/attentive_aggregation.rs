@@ -3,7 +3,8 @@ use burn::prelude::*;
 use burn::tensor::activation::relu;
 
 use super::conv_bn_relu_res1d::conv1;
-use crate::ops::{gather_columns, group_softmax_sum, pointwise_conv1d};
+use cfi2p_kernels::index::gather_columns;
+use cfi2p_kernels::{group_softmax_sum, pointwise_conv1d};
 
 /// Attentive aggregation, the reference `GroupPointTransformer(d, d)` (`PointNN.py`): pools
 /// variable-size groups of members (points) into their centres (nodes) with vector attention

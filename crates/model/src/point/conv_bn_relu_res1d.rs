@@ -3,7 +3,9 @@ use burn::nn::{BatchNorm, BatchNormConfig};
 use burn::prelude::*;
 
 use crate::image::LEAKY_SLOPE;
-use crate::ops::{batch_norm, leaky_relu, pointwise_conv1d};
+use cfi2p_kernels::{leaky_relu, pointwise_conv1d};
+
+use crate::ops::batch_norm;
 
 /// Reference `ConvBNReLURes1D(cin, cout)` (`PointNN.py`): main path Conv1d(cin→cin) → BN →
 /// LeakyReLU → Conv1d(cin→cout) → BN; shortcut identity or Conv1d(cin→cout) + BN; output

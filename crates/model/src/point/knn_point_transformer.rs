@@ -2,7 +2,10 @@ use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::activation::relu;
 
-use crate::ops::{gather_rows, knn_indices, neighbour_softmax_sum};
+use cfi2p_kernels::index::gather_rows;
+use cfi2p_kernels::neighbour_softmax_sum;
+
+use crate::ops::knn_indices;
 
 /// The reference `KnnPointTransformer(d, d, k)` (Point Transformer, ICCV'21) on node tokens:
 /// `x = fc1(f)`; for neighbour j of i (k nearest by squared distance, itself included)

@@ -4,7 +4,9 @@ use burn::prelude::*;
 
 use super::conv_bn_relu_res1d::conv1;
 use crate::image::LEAKY_SLOPE;
-use crate::ops::{batch_norm, leaky_relu, pointwise_conv1d};
+use cfi2p_kernels::{leaky_relu, pointwise_conv1d};
+
+use crate::ops::batch_norm;
 
 /// Reference `MiniPointNet(cin, cout)`: three `[Conv1d k=1 → BN1d → LeakyReLU(0.2)]`,
 /// widths cin→cout, cout→cout, cout→cout.

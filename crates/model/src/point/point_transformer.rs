@@ -4,7 +4,9 @@ use super::{
     GroupPointTransformer, GroupPointTransformerConfig, KnnPointTransformer,
     KnnPointTransformerConfig, MiniPointNet, MiniPointNetConfig,
 };
-use crate::ops::{gather_columns, nearest_indices};
+use cfi2p_kernels::index::gather_columns;
+
+use crate::ops::nearest_indices;
 use crate::transformer::{Block, BlockConfig};
 
 /// Reference `PointTransformer` (`PointViT.py`): the two-level hierarchy points → nodes →

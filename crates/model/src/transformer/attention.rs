@@ -1,8 +1,5 @@
 use burn::nn::{Dropout, DropoutConfig, Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::activation::softmax;
-use burn::tensor::module::attention;
-use burn::tensor::ops::AttentionModuleOptions;
 
 /// Multi-head scaled dot-product attention with biased Q/K/V/out projections (reference
 /// `Attention` in `CoarseI2P.py` / `ImageViT.py` / `PointViT.py` / `FineI2P.py`).
@@ -76,10 +73,7 @@ impl Attention {
         y: Tensor<3>,
         masks: Option<(Tensor<2>, Tensor<2>)>,
     ) -> Tensor<3> {
-        let [b, l, d] = x.dims();
-        let [_, s, _] = y.dims();
-        let h = self.num_head;
-        let hd = d / h;
+        let d = x.dims()[2];
         let mut q = self.query.forward(x);
         let mut k = self.key.forward(y.clone());
         let mut v = self.value.forward(y);
@@ -90,27 +84,8 @@ impl Attention {
             k = k * my.clone();
             v = v * my;
         }
-        let scale = 1.0 / (hd as f64).sqrt();
-        if crate::backend::is_host_inference(&q.device()) {
-            // CPU inference: the host kernel (1.6× Burn's fused attention on the fine blocks'
-            // 8 heads of width 8) reads the heads packed, no split copies
-            let context = crate::ops::attention_host(q, k, v, h, scale);
-            return self.proj_dropout.forward(self.out.forward(context));
-        }
-        let q = q.reshape([b, l, h, hd]).swap_dims(1, 2); // [B, H, L, hd]
-        let k = k.reshape([b, s, h, hd]).swap_dims(1, 2); // [B, H, S, hd]
-        let v = v.reshape([b, s, h, hd]).swap_dims(1, 2); // [B, H, S, hd]
-        let context = if q.device().is_autodiff() {
-            // training: explicit probabilities, so that their dropout applies
-            let scores = q.matmul(k.swap_dims(2, 3)).mul_scalar(scale); // [B, H, L, S]
-            let probs = self.attn_dropout.forward(softmax(scores, 3));
-            probs.matmul(v) // [B, H, L, hd]
-        } else {
-            // inference elsewhere (wgpu; dropout is the identity): Burn's fused attention
-            let options = AttentionModuleOptions { scale: Some(scale), ..Default::default() };
-            attention(q, k, v, None, None, options)
-        };
-        let context = context.swap_dims(1, 2).reshape([b, l, d]); // [B, L, D]
+        let scale = 1.0 / ((d / self.num_head) as f64).sqrt();
+        let context = cfi2p_kernels::attention(q, k, v, self.num_head, scale, &self.attn_dropout);
         self.proj_dropout.forward(self.out.forward(context))
     }
 }
@@ -127,24 +102,6 @@ mod tests {
         let x = Tensor::<3>::random([b, l, d], burn::tensor::Distribution::Default, &device);
         let y = Tensor::<3>::random([b, s, d], burn::tensor::Distribution::Default, &device);
         assert_eq!(attn.forward(x, y, None).dims(), [b, l, d]);
-    }
-
-    #[test]
-    fn fused_inference_path_equals_the_explicit_one() {
-        let device = Device::flex();
-        let [b, l, s, d, h] = [2, 5, 7, 12, 3];
-        let attn = AttentionConfig::new().with_embed_dim(d).with_num_head(h).init(&device);
-        let x = Tensor::<3>::random([b, l, d], burn::tensor::Distribution::Default, &device);
-        let y = Tensor::<3>::random([b, s, d], burn::tensor::Distribution::Default, &device);
-        let fused = attn.forward(x.clone(), y.clone(), None);
-        // the explicit path runs on an autodiff device (dropout 0.1 only acts in training mode)
-        let ad = device.clone().autodiff();
-        let explicit = attn.clone().valid().to_device(&ad);
-        let out = explicit.forward(x.autodiff(), y.autodiff(), None);
-        let [_, _, _] = out.dims();
-        out.inner()
-            .into_data()
-            .assert_approx_eq::<f32>(&fused.into_data(), burn::tensor::Tolerance::absolute(1e-5));
     }
 
     #[test]

@@ -1,4 +1,4 @@
-use burn::nn::{Dropout, DropoutConfig, Gelu, Linear, LinearConfig};
+use burn::nn::{Dropout, DropoutConfig, Linear, LinearConfig};
 use burn::prelude::*;
 
 /// The attention blocks' feed-forward network: `Drop(fc2(Drop(GELU(fc1(x)))))`, exact GELU.
@@ -22,8 +22,6 @@ pub struct Mlp {
     pub fc1: Linear,
     /// hidden → D.
     pub fc2: Linear,
-    /// Exact (erf) GELU.
-    pub act_fn: Gelu,
     /// Shared dropout.
     pub dropout: Dropout,
 }
@@ -40,7 +38,6 @@ impl MlpConfig {
             fc2: LinearConfig::new(self.mlp_dim, self.embed_dim)
                 .with_initializer(xavier)
                 .init(device),
-            act_fn: Gelu::new(),
             dropout: DropoutConfig::new(self.dropout).init(),
         }
     }
@@ -51,12 +48,7 @@ impl Mlp {
     /// - `x`: `[B, L, D]`
     /// - output: `[B, L, D]`
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        // inference on a CPU device: one fused host pass (dropout is the identity there)
-        if crate::backend::is_host_inference(&x.device()) {
-            return crate::ops::mlp_gelu_host(x, &self.fc1, &self.fc2);
-        }
-        let x = self.dropout.forward(self.act_fn.forward(self.fc1.forward(x)));
-        self.dropout.forward(self.fc2.forward(x))
+        cfi2p_kernels::mlp_gelu(x, &self.fc1, &self.fc2, &self.dropout)
     }
 }
 

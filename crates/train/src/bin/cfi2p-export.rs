@@ -36,12 +36,8 @@ struct Args {
     allow_partial: bool,
 }
 
-// mimalloc with freed pages kept mapped (see cfi2p_model::alloc)
-cfi2p_model::global_allocator!();
-
 fn main() -> anyhow::Result<()> {
-    cfi2p_model::alloc::keep_freed_pages();
-    cfi2p_model::threads::main_thread_joins_pool().context("building the CPU thread pool")?;
+    cfi2p_runtime::start().context("building the CPU thread pool")?;
     let args = Args::parse();
     let device = Backend::Flex.device()?;
     match (&args.checkpoint, &args.import) {

@@ -1,0 +1,56 @@
+//! The speed paths of the CFI2P network, kept apart from its layers.
+//!
+//! Each op is one function the model calls (`cfi2p_kernels::attention(q, k, v, …)`) and a
+//! module holding its **reference composition** (the op's definition in Burn tensor ops, any
+//! backend) beside its kernels, with a test that the two agree. Where an op runs is decided
+//! here ([`target::Target`]), never in a layer:
+//!
+//! | op | reference | kernels |
+//! |---|---|---|
+//! | [`attention()`] | explicit softmax · V (training), Burn's fused op (inference) | host loop (CPU inference) |
+//! | [`mlp_gelu()`] | Burn's linears and GELU | fused, chunked host GEMMs (CPU inference) |
+//! | [`log_optimal_transport()`] | log-domain Sinkhorn on tensors | exp-domain f64 host loop (CPU inference) |
+//! | [`batch_norm_train()`] | Burn's `batch_norm_train` | host forward + backward (flex autodiff) |
+//! | [`conv2d()`] | `Conv2d::forward` | im2col × GEMM weight gradient (flex autodiff) |
+//! | [`group_softmax_sum()`] | gathers and scatters | fused host op + backward (flex) |
+//! | [`neighbour_softmax_sum()`] | softmax · values | fused host op + backward (flex) |
+//! | [`pointwise_conv1d()`] | `Conv1d::forward` | a batched matmul (two-GEMM backward) |
+//! | [`leaky_relu()`] | Burn's `leaky_relu` | `x + (1 − a)·relu(−x)` under autodiff |
+//!
+//! Cargo features: without any, every op is its reference (what `cfi2p-model` builds with on
+//! its own); `host` adds the CPU-inference kernels, `flex` the flex training kernels (it
+//! implies `host`), `ndarray` lets `host` recognise ndarray devices. The binaries' crate
+//! enables them.
+//!
+//! Adding a speed path: a folder `src/<op>/` with `mod.rs` (the public function and its
+//! dispatch on [`target::Target`]), `reference.rs` (the composition), the kernel (`host.rs`)
+//! and, for training, its autodiff op (`backward.rs`), and a test in `mod.rs` that the kernel
+//! equals the reference in values and gradients at distinct sizes.
+
+pub mod attention;
+pub mod batch_norm;
+pub mod conv2d;
+#[cfg(feature = "flex")]
+mod flex;
+pub mod group_softmax_sum;
+pub mod index;
+mod leaky_relu;
+#[cfg(feature = "host")]
+mod math;
+pub mod mlp;
+pub mod neighbour_softmax_sum;
+pub mod optimal_transport;
+mod pointwise_conv1d;
+pub mod target;
+#[cfg(test)]
+mod testing;
+
+pub use attention::attention;
+pub use batch_norm::batch_norm_train;
+pub use conv2d::conv2d;
+pub use group_softmax_sum::group_softmax_sum;
+pub use leaky_relu::leaky_relu;
+pub use mlp::mlp_gelu;
+pub use neighbour_softmax_sum::neighbour_softmax_sum;
+pub use optimal_transport::log_optimal_transport;
+pub use pointwise_conv1d::pointwise_conv1d;

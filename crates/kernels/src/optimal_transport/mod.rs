@@ -1,0 +1,117 @@
+//! The log-domain optimal transport of the coarse and fine matching (rows: image side,
+//! columns: point side).
+//!
+//! - [`reference`]: log-domain Sinkhorn on tensors (training, and devices without a host
+//!   kernel);
+//! - [`host`]: exp-domain iterations in f64 for inference on a CPU device.
+
+#[cfg(feature = "host")]
+pub mod host;
+pub mod reference;
+
+use burn::prelude::*;
+
+#[cfg(feature = "host")]
+use crate::target::Target;
+
+/// SuperGlue's `log_optimal_transport`: scores augmented with a dustbin row and column of the
+/// slack score `alpha`, `iters` Sinkhorn iterations (rows, then columns), `log((m+n)·P)`.
+///
+/// # Shapes
+/// - `scores`: `[B, m, n]` (rows: image side, columns: point side)
+/// - `alpha`: `[1]`
+/// - output: `[B, m + 1, n + 1]`
+pub fn log_optimal_transport(scores: Tensor<3>, alpha: Tensor<1>, iters: usize) -> Tensor<3> {
+    #[cfg(feature = "host")]
+    if Target::of(&scores.device()) == Target::HostInference
+        && let Some(out) = host::log_optimal_transport_host(scores.clone(), alpha.clone(), iters)
+    {
+        return out;
+    }
+    reference::log_optimal_transport_tensor(scores, alpha, iters)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::{Distribution, Tolerance};
+
+    #[cfg(feature = "host")]
+    #[test]
+    fn host_and_tensor_versions_agree() {
+        use super::reference::log_optimal_transport_tensor;
+        let device = Device::flex();
+        let [b, m, n] = [3, 9, 6];
+        let scores = Tensor::<3>::random([b, m, n], Distribution::Normal(0.0, 3.0), &device);
+        // with masked rows and columns as the fine stage writes them
+        let scores = scores
+            .slice_assign([1..2, 7..9, 0..n], Tensor::<3>::full([1, 2, n], -1e6, &device))
+            .slice_assign([2..3, 0..m, 4..6], Tensor::<3>::full([1, m, 2], -1e6, &device));
+        let alpha = Tensor::<1>::from_floats([1.3], &device);
+        for iters in [1, 3, 100] {
+            let host =
+                host::log_optimal_transport_host(scores.clone(), alpha.clone(), iters).unwrap();
+            let tensor = log_optimal_transport_tensor(scores.clone(), alpha.clone(), iters);
+            host.clone().exp().into_data().assert_approx_eq::<f32>(
+                &tensor.clone().exp().into_data(),
+                Tolerance::absolute(1e-5),
+            );
+            // the masked entries stay at −1e6 up to its f32 resolution
+            host.into_data().assert_approx_eq::<f32>(&tensor.into_data(), Tolerance::absolute(0.2));
+        }
+    }
+
+    #[test]
+    fn marginals_after_the_final_column_update() {
+        let device = Device::flex();
+        let [b, m, n] = [2, 5, 7];
+        let scores = Tensor::<3>::random([b, m, n], Distribution::Normal(0.0, 2.0), &device);
+        let alpha = Tensor::<1>::from_floats([0.7], &device);
+        let z = log_optimal_transport(scores, alpha, 100);
+        assert_eq!(z.dims(), [b, m + 1, n + 1]);
+        let p = z.exp();
+        // every real column sums to 1, the dustbin column to m
+        let cols = p.clone().sum_dim(1).reshape([b, n + 1]);
+        let mut expected = vec![1.0f32; n + 1];
+        expected[n] = m as f32;
+        let expected: Vec<f32> = (0..b).flat_map(|_| expected.clone()).collect();
+        cols.into_data().assert_approx_eq::<f32>(
+            &TensorData::new(expected, [b, n + 1]),
+            Tolerance::absolute(1e-4),
+        );
+        // rows: ≈ 1 and n for the dustbin row after convergence
+        let rows = p.sum_dim(2).reshape([b, m + 1]).into_data().try_to_vec::<f32>().unwrap();
+        for bb in 0..b {
+            for i in 0..m {
+                assert!(
+                    (rows[bb * (m + 1) + i] - 1.0).abs() < 1e-3,
+                    "row {i}: {}",
+                    rows[bb * (m + 1) + i]
+                );
+            }
+            assert!((rows[bb * (m + 1) + m] - n as f32).abs() < 1e-2);
+        }
+    }
+
+    #[test]
+    fn masked_rows_and_columns_go_to_the_dustbins() {
+        let device = Device::flex();
+        let [m, n] = [4, 3];
+        let scores = Tensor::<3>::random([1, m, n], Distribution::Default, &device);
+        // row 3 and column 2 masked with −1e6 as the fine stage does
+        let masked = scores
+            .clone()
+            .slice_assign([0..1, 3..4, 0..n], Tensor::<3>::full([1, 1, n], -1e6, &device))
+            .slice_assign([0..1, 0..m, 2..3], Tensor::<3>::full([1, m, 1], -1e6, &device));
+        let p = log_optimal_transport(masked, Tensor::<1>::from_floats([1.0], &device), 100).exp();
+        let v = p.into_data().try_to_vec::<f32>().unwrap();
+        let at = |i: usize, j: usize| v[i * (n + 1) + j];
+        for j in 0..n {
+            assert!(at(3, j) < 1e-6);
+        }
+        for i in 0..m {
+            assert!(at(i, 2) < 1e-6);
+        }
+        assert!((at(m, 2) - 1.0).abs() < 1e-5, "masked column's mass is in the dustbin row");
+    }
+}

@@ -1,0 +1,313 @@
+//! Benchmark at the official sizes, B = 1 on the CPU (issue 5's table):
+//! coarse forward, fine forward, test-time extraction, total, peak memory, parameter count,
+//! and a coarse training step (forward + backward) at the batch sizes given.
+//!
+//! ```sh
+//! RAYON_NUM_THREADS=2 cargo run --release -p cfi2p-train --example bench -- [--backend flex] [--train-batches 1,8] [--runs 3]
+//! ```
+//!
+//! Uses the parity fixtures (official random weights and the KITTI sample, ~100 candidates)
+//! when they are found (`CFI2P_PARITY_DIR` or `<shared>/fixtures/parity`), random weights and
+//! inputs otherwise.
+
+use std::time::Instant;
+
+use burn::grad_clipping::GradientClippingConfig;
+use burn::optim::decay::WeightDecayConfig;
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::prelude::*;
+use burn::tensor::Distribution;
+use cfi2p_model::coarse::CoarseInput;
+use cfi2p_model::fine::{
+    Candidates, CountRule, ExtractionInput, FineI2PConfig, FineInput, SamplingReplay,
+    extract_correspondences,
+};
+use cfi2p_model::weights::{load_state_dict, num_parameters};
+use cfi2p_model::{Backend, StateDict};
+
+fn peak_rss_mib() -> f64 {
+    std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).map(|l| l.to_string()))
+        .and_then(|l| l.split_whitespace().nth(1).and_then(|v| v.parse::<f64>().ok()))
+        .map_or(f64::NAN, |kb| kb / 1024.0)
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    v[v.len() / 2]
+}
+
+fn arg(name: &str) -> Option<String> {
+    let args: Vec<String> = std::env::args().collect();
+    args.iter().position(|a| a == name).and_then(|i| args.get(i + 1).cloned())
+}
+
+fn main() {
+    // the binaries' allocator and thread pool (cfi2p-runtime): the numbers are theirs
+    cfi2p_runtime::start().expect("rayon pool");
+    let backend: Backend = arg("--backend").map_or(Backend::Flex, |b| b.parse().expect("backend"));
+    let runs: usize = arg("--runs").map_or(3, |r| r.parse().expect("runs"));
+    let train_batches: Vec<usize> = arg("--train-batches")
+        .map_or(vec![1], |s| s.split(',').map(|v| v.parse().expect("batch")).collect());
+    let device = backend.device().expect("device");
+    device.seed(0);
+    let fixtures = cfi2p_testkit::parity_dir().filter(|d| d.join("weights.safetensors").is_file());
+
+    let config = FineI2PConfig::new();
+    let mut model = config.init(&device);
+    let (input, source) = match &fixtures {
+        Some(dir) => {
+            let weights =
+                StateDict::from_safetensors(dir.join("weights.safetensors")).expect("weights");
+            load_state_dict(&mut model, &weights, true).expect("load");
+            let s = StateDict::from_safetensors(dir.join("sample.safetensors")).expect("sample");
+            let input = FineInput {
+                coarse: CoarseInput {
+                    img: s.float::<3>("img", &device).unwrap().unsqueeze_dim(0),
+                    pc: s.float::<2>("pc", &device).unwrap().unsqueeze_dim(0),
+                    node: s.float::<2>("node", &device).unwrap().unsqueeze_dim(0),
+                    pt2node: s.int::<1>("pt2node", &device).unwrap().unsqueeze_dim(0),
+                },
+                point_xy_float: s.float::<2>("point_xy_float", &device).unwrap().unsqueeze_dim(0),
+            };
+            (input, "fixture weights + KITTI sample")
+        }
+        None => {
+            let n: usize = 40960;
+            let pc = Tensor::<3>::random([1, 3, n], Distribution::Uniform(-40.0, 40.0), &device);
+            let idx: Vec<i32> = (0..n).map(|k| (k % 1280) as i32).collect();
+            let input = FineInput {
+                coarse: CoarseInput {
+                    img: Tensor::<4>::random([1, 3, 160, 512], Distribution::Default, &device),
+                    pc: pc.clone(),
+                    node: pc.narrow(2, 0, 1280),
+                    pt2node: Tensor::from_data(TensorData::new(idx, [1, n]), &device),
+                },
+                point_xy_float: Tensor::<3>::random(
+                    [1, 2, n],
+                    Distribution::Uniform(0.0, 128.0),
+                    &device,
+                ),
+            };
+            (input, "random weights and inputs")
+        }
+    };
+    println!(
+        "backend {backend}, {source}, threads {}",
+        std::env::var("RAYON_NUM_THREADS").unwrap_or("default".into())
+    );
+    println!("parameters: {}", num_parameters(&model));
+
+    let only = arg("--only");
+    if only.as_deref() != Some("train") {
+        bench_eval(&model, &config, &input, runs);
+    }
+    if only.as_deref() != Some("eval") {
+        bench_train(&config, &input, &device, &train_batches);
+    }
+}
+
+fn bench_eval(
+    model: &cfi2p_model::fine::FineI2P,
+    config: &FineI2PConfig,
+    input: &FineInput,
+    runs: usize,
+) {
+    let (mut t_coarse, mut t_fine, mut t_extract) = (Vec::new(), Vec::new(), Vec::new());
+    let mut candidates = 0;
+    let mut kept = 0;
+    for _ in 0..runs {
+        let t = Instant::now();
+        let out = model.coarse_model.forward(input.coarse.clone());
+        let _ = out.log_assign.into_data();
+        t_coarse.push(t.elapsed().as_secs_f64());
+
+        let t = Instant::now();
+        let out = model.forward(input.clone(), &Candidates::Predicted, &SamplingReplay::default());
+        let _ = out.fine_log_assign.clone().into_data();
+        t_fine.push(t.elapsed().as_secs_f64());
+        candidates = out.sampling.b_idx.len();
+
+        let t = Instant::now();
+        let set_sizes = out.sampling.n_idx.iter().map(|&j| out.sampling.set_sizes[0][j]).collect();
+        let ex = extract_correspondences(
+            ExtractionInput {
+                fine_log_assign: out.fine_log_assign,
+                coarse_scores: out.sampling.coarse_scores,
+                pt_mask: out.sampling.pt_mask,
+                pixel_mask: out.sampling.pixel_mask,
+                pixel_xy: out.sampling.pixel_xy,
+                point_3d: out.sampling.point_3d,
+                set_sizes,
+                topk: config.topk_proxy,
+            },
+            CountRule::Code,
+        );
+        t_extract.push(t.elapsed().as_secs_f64());
+        kept = ex.corr_cand.len();
+    }
+    let (c, f, e) = (median(t_coarse), median(t_fine), median(t_extract));
+    println!("candidates L = {candidates}, kept correspondences = {kept}");
+    println!("| stage | median of {runs} (s) |\n|---|---|");
+    println!("| coarse forward (eval) | {c:.3} |");
+    println!("| fine forward incl. its coarse pass | {f:.3} |");
+    println!("| fine stage alone (difference) | {:.3} |", f - c);
+    println!("| test-time extraction | {e:.4} |");
+    println!("| total eval (fine forward + extraction) | {:.3} |", f + e);
+    println!("peak RSS after eval: {:.0} MiB", peak_rss_mib());
+
+    // breakdown of the fine stage (one run)
+    let coarse_out = model.coarse_model.forward(input.coarse.clone());
+    let t = Instant::now();
+    let feats = model.features(&coarse_out, input.coarse.pt2node.clone());
+    let _ = feats.pt_feat_fine.clone().into_data();
+    let t_feat = t.elapsed().as_secs_f64();
+    let [b1, ni1, np1] = coarse_out.log_assign.dims();
+    let scores = coarse_out.log_assign.clone().slice([0..b1, 0..ni1 - 1, 0..np1 - 1]).exp();
+    let scores = scores.clone().mask_fill(scores.lower_elem(config.coarse_matching_thres), 0.0);
+    let t = Instant::now();
+    let sampling = model.sample(
+        scores,
+        &Candidates::Predicted,
+        input.coarse.pt2node.clone(),
+        coarse_out.node2proxy.clone(),
+        input.coarse.pc.clone(),
+        input.point_xy_float.clone(),
+        &SamplingReplay::default(),
+        coarse_out.img_feat.dims()[3],
+    );
+    let (pix, pts) = model.gather_tokens(&feats, &sampling);
+    let _ = pts.clone().into_data();
+    let t_sample = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let (_, _, masked, _) = model.match_candidates(
+        pix.clone(),
+        pts.clone(),
+        sampling.pixel_mask.clone(),
+        sampling.pt_mask.clone(),
+    );
+    let _ = masked.clone().into_data();
+    let t_match = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let z =
+        cfi2p_kernels::log_optimal_transport(masked, model.bin_score.val(), model.sinkhorn_iters);
+    let _ = z.into_data();
+    let t_ot = t.elapsed().as_secs_f64();
+    println!(
+        "fine breakdown: features {t_feat:.3} s, sampling+gather {t_sample:.3} s, masked blocks + OT {t_match:.3} s (of which OT alone {t_ot:.3} s)"
+    );
+}
+
+/// Forward and backward time of each coarse part on its own (the backward of its output's sum).
+fn train_breakdown(config: &FineI2PConfig, input: &FineInput, device: &Device, b: usize) {
+    let ad = device.clone().autodiff();
+    let coarse = config.coarse.clone().init(&ad);
+    let x = &input.coarse;
+    let img = Tensor::cat(vec![x.img.clone(); b], 0).autodiff();
+    let rep = |t: Tensor<3>| Tensor::cat(vec![t; b], 0).autodiff();
+    let time = |name: &str, f: &dyn Fn() -> Tensor<3>| {
+        let _ = f().sum().backward(); // warm-up: first-touch page faults are not the op's cost
+        let t = Instant::now();
+        let y = f();
+        let _ = y.clone().into_data();
+        let t_fwd = t.elapsed().as_secs_f64();
+        let _ = y.sum().backward();
+        println!(
+            "{name}: forward {t_fwd:.3} s, backward {:.3} s",
+            t.elapsed().as_secs_f64() - t_fwd
+        );
+    };
+    let emb = &coarse.img_transformer.embeddings;
+    time("image CNN", &|| emb.mini_resnet.forward(img.clone()).flatten(2, 3));
+    let feat = emb.mini_resnet.forward(img.clone()).detach().require_grad();
+    time("patch conv + embed", &|| emb.embed(emb.patch_conv(feat.clone())));
+    let tokens = emb.embed(emb.patch_conv(feat.clone())).detach().require_grad();
+    time("image SA", &|| {
+        let mut t = tokens.clone();
+        for block in &coarse.img_transformer.sa_encoder_layers {
+            t = block.forward(t.clone(), t);
+        }
+        t
+    });
+    time("point side", &|| {
+        coarse
+            .pt_transformer
+            .forward(
+                rep(x.pc.clone()),
+                rep(x.node.clone()),
+                Tensor::cat(vec![x.pt2node.clone(); b], 0).autodiff(),
+            )
+            .proxy
+    });
+    let full = coarse.forward(CoarseInput {
+        img: img.clone(),
+        pc: rep(x.pc.clone()),
+        node: rep(x.node.clone()),
+        pt2node: Tensor::cat(vec![x.pt2node.clone(); b], 0).autodiff(),
+    });
+    let img_proxy = full.img_proxy.detach().require_grad();
+    let pt_proxy = full.pt_proxy.detach().require_grad();
+    time("6 rounds + OT (from the proxies of a full forward)", &|| {
+        let (mut ip, mut pp) = (img_proxy.clone(), pt_proxy.clone());
+        for r in 0..coarse.p2i_ca_layers.len() {
+            ip = coarse.p2i_ca_layers[r].forward(ip, pp.clone());
+            pp = coarse.i2p_ca_layers[r].forward(pp, ip.clone());
+            ip = coarse.img_sa_layers[r].forward(ip.clone(), ip);
+            pp = coarse.pt_sa_layers[r].forward(pp.clone(), pp);
+        }
+        let s = ip.matmul(pp.swap_dims(1, 2));
+        cfi2p_kernels::log_optimal_transport(s, coarse.bin_score.val(), coarse.sinkhorn_iters)
+    });
+}
+
+fn bench_train(
+    config: &FineI2PConfig,
+    input: &FineInput,
+    device: &Device,
+    train_batches: &[usize],
+) {
+    if std::env::args().any(|a| a == "--breakdown") {
+        train_breakdown(config, input, device, train_batches[0]);
+    }
+    // coarse training step as the trainer runs it (spec §4.1): forward, backward, Adam with
+    // L2 decay 1e-6 and value clipping 1.0; one untimed step first so the allocator is warm.
+    let ad = device.clone().autodiff();
+    for &b in train_batches {
+        let mut coarse = config.coarse.clone().init(&ad);
+        let mut optim = AdamConfig::new()
+            .with_beta_1(0.9)
+            .with_beta_2(0.99)
+            .with_weight_decay(Some(WeightDecayConfig::new(1e-6)))
+            .with_grad_clipping(Some(GradientClippingConfig::Value(1.0)))
+            .init();
+        let rep = |t: Tensor<3>| Tensor::cat(vec![t; b], 0);
+        let x = &input.coarse;
+        let batch = CoarseInput {
+            img: Tensor::cat(vec![x.img.clone(); b], 0).autodiff(),
+            pc: rep(x.pc.clone()).autodiff(),
+            node: rep(x.node.clone()).autodiff(),
+            pt2node: Tensor::cat(vec![x.pt2node.clone(); b], 0).autodiff(),
+        };
+        for step in 0..2 {
+            let t = Instant::now();
+            let out = coarse.forward(batch.clone());
+            let loss = out.log_assign.mean();
+            let _ = loss.clone().into_data();
+            let t_fwd = t.elapsed().as_secs_f64();
+            let grads = GradientsParams::from_grads(loss.backward(), &coarse);
+            let t_bwd = t.elapsed().as_secs_f64() - t_fwd;
+            coarse = optim.step(1e-3, coarse, grads);
+            let total = t.elapsed().as_secs_f64();
+            let what = if step == 0 { "warm-up" } else { "timed" };
+            println!(
+                "{what} step B = {b}: forward {t_fwd:.3} s, backward {t_bwd:.3} s, Adam {:.3} s",
+                total - t_fwd - t_bwd
+            );
+            if step == 1 {
+                println!("| coarse training step fwd+bwd+Adam, B = {b} | {total:.3} s |");
+            }
+        }
+        println!("peak RSS after B = {b}: {:.0} MiB", peak_rss_mib());
+    }
+}
