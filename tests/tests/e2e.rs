@@ -1,18 +1,21 @@
 //! End-to-end runs of the training library on `configs/test-tiny.toml` (tiny synthetic scenes,
-//! a few steps per stage): train, resume, fine stage on the frozen coarse network, evaluate,
-//! and the errors users meet first.
+//! a few steps per stage): train, resume, fine stage on the frozen coarse network, export,
+//! register, evaluate, and the errors users meet first. One run is trained once and shared.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
+use std::sync::{Mutex, MutexGuard, OnceLock};
 
 use burn::module::Module;
+use cfi2p_geometry::Rigid3;
+use cfi2p_geometry::frames::{Camera, Lidar};
 use cfi2p_model::Backend;
 use cfi2p_train::ExperimentConfig;
 use cfi2p_train::checkpoint;
 use cfi2p_train::eval::{EvalOptions, evaluate};
-use cfi2p_train::trainer::{TrainOptions, create_run, train_coarse, train_fine};
+use cfi2p_train::trainer::{StageOutcome, TrainOptions, create_run, train_coarse, train_fine};
 
 fn workspace() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+    cfi2p_testkit::workspace_root()
 }
 
 fn tiny_config(tag: &str) -> (ExperimentConfig, PathBuf, PathBuf) {
@@ -52,21 +55,55 @@ fn a_misspelled_key_names_the_key_and_the_file() {
     std::fs::remove_file(&path).ok();
 }
 
+/// One coarse + fine run of `configs/test-tiny.toml`, trained once and shared by the tests
+/// below (each checks one part, so a failure names it).
+struct TrainedRun {
+    config: ExperimentConfig,
+    file: PathBuf,
+    out: PathBuf,
+    run: PathBuf,
+    coarse: StageOutcome,
+    fine: StageOutcome,
+}
+
+/// The shared run; the first test to ask trains it.
+fn trained_run() -> &'static TrainedRun {
+    static RUN: OnceLock<TrainedRun> = OnceLock::new();
+    RUN.get_or_init(|| {
+        let (config, file, out) = tiny_config("train");
+        let run = create_run(&config, &file).unwrap();
+        let coarse = train_coarse(&run, Backend::Flex, &QUIET).unwrap();
+        let fine = train_fine(&run, Backend::Flex, &QUIET).unwrap();
+        TrainedRun { config, file, out, run, coarse, fine }
+    })
+}
+
+/// The tests share the device's seeded generator, and the resume test needs its draws
+/// undisturbed: they take turns.
+fn one_at_a_time() -> MutexGuard<'static, ()> {
+    static LOCK: Mutex<()> = Mutex::new(());
+    LOCK.lock().unwrap_or_else(|poisoned| poisoned.into_inner())
+}
+
 #[test]
-fn train_resume_fine_and_evaluate() {
-    let (config, file, out) = tiny_config("train");
-    // uninterrupted coarse run
-    let run_a = create_run(&config, &file).unwrap();
-    let a = train_coarse(&run_a, Backend::Flex, &QUIET).unwrap();
+fn coarse_training_validates_at_step_0_and_writes_the_run_files() {
+    let _turn = one_at_a_time();
+    let TrainedRun { run, coarse: a, .. } = trained_run();
     assert_eq!(a.steps_done, a.total_steps);
     assert_eq!(a.train_losses.len(), a.total_steps);
     assert!(a.train_losses.iter().all(|(_, l)| l.is_finite()));
     assert_eq!(a.val_losses.first().map(|v| v.0), Some(0), "validation at step 0");
     for file in ["config.toml", "run.json", "metrics.jsonl", "loss.png"] {
-        assert!(run_a.join(file).is_file(), "{file} missing");
+        assert!(run.join(file).is_file(), "{file} missing");
     }
+}
+
+#[test]
+fn a_resumed_run_gives_the_uninterrupted_losses() {
+    let _turn = one_at_a_time();
+    let TrainedRun { config, file, coarse: a, .. } = trained_run();
     // the same run killed after step 3, then resumed: the next losses are the same
-    let run_b = create_run(&config, &file).unwrap();
+    let run_b = create_run(config, file).unwrap();
     let stop = TrainOptions { stop_after_step: Some(3), quiet: true };
     let b1 = train_coarse(&run_b, Backend::Flex, &stop).unwrap();
     assert_eq!(b1.steps_done, 3);
@@ -75,9 +112,12 @@ fn train_resume_fine_and_evaluate() {
     let resumed: Vec<f32> = b1.train_losses.iter().chain(&b2.train_losses).map(|x| x.1).collect();
     let straight: Vec<f32> = a.train_losses.iter().map(|x| x.1).collect();
     assert_eq!(resumed, straight, "resumed losses differ from the uninterrupted run");
+}
 
-    // fine stage: the coarse network stays frozen
-    let f = train_fine(&run_a, Backend::Flex, &QUIET).unwrap();
+#[test]
+fn the_fine_stage_keeps_the_coarse_network_and_records_registration() {
+    let _turn = one_at_a_time();
+    let TrainedRun { config, run: run_a, fine: f, .. } = trained_run();
     assert_eq!(f.steps_done, f.total_steps);
     assert!(f.train_losses.iter().all(|(_, l)| l.is_finite() && *l > 0.0));
     let device = Backend::Flex.device().unwrap();
@@ -88,7 +128,7 @@ fn train_resume_fine_and_evaluate() {
         |c: &cfi2p_model::CoarseI2PConfig| c.init(&device),
     )
     .unwrap();
-    let fine = cfi2p_train::eval::load_fine(&config, Some(&run_a), &device).unwrap();
+    let fine = cfi2p_train::eval::load_fine(config, Some(run_a), &device).unwrap();
     // the test protocol ran at fine step 0, every step and at the end, on the run's clock
     let registration =
         cfi2p_train::report::read_registration(&run_a.join("registration.jsonl")).unwrap();
@@ -99,10 +139,23 @@ fn train_resume_fine_and_evaluate() {
     assert!(registration[0].elapsed_s > coarse_state.elapsed_s, "the fine clock continues");
     assert!(registration.iter().all(|r| r.n_pairs == 2 && r.oracle_rr >= r.no_motion_rr));
     assert!(run_a.join("registration.png").is_file());
+    // `best = "last"`: the fine stage's best pointer follows its last validated checkpoint
+    let pointer = |name: &str| checkpoint::read_pointer(&run_a.join("fine").join(name)).unwrap();
+    assert_eq!(
+        (pointer("best.json").step, pointer("last.json").step),
+        (f.total_steps, f.total_steps)
+    );
     let a_bin = coarse.bin_score.val().into_data();
     let b_bin = fine.coarse_model.bin_score.val().into_data();
     assert_eq!(a_bin, b_bin, "the coarse model changed during the fine stage");
+}
 
+#[test]
+fn export_then_import_gives_identical_correspondences() {
+    let _turn = one_at_a_time();
+    let TrainedRun { config, out, run, .. } = trained_run();
+    let device = Backend::Flex.device().unwrap();
+    let fine = cfi2p_train::eval::load_fine(config, Some(run), &device).unwrap();
     // export under the PyTorch names, import back: identical outputs
     let st = out.join("fine.safetensors");
     let tensors = cfi2p_train::export::to_pytorch(&fine).unwrap();
@@ -111,17 +164,25 @@ fn train_resume_fine_and_evaluate() {
     let (back, report) =
         cfi2p_train::export::import_state_dict(&st, &model_cfg, &device, None, true).unwrap();
     assert!(report.is_complete(), "{report:?}");
-    let batcher = cfi2p_train::trainer::batcher(&config).unwrap();
-    let test = cfi2p_train::trainer::open_split(&config, cfi2p_data::kitti::Split::Test).unwrap();
+    let batcher = cfi2p_train::trainer::batcher(config).unwrap();
+    let test = cfi2p_train::trainer::open_split(config, cfi2p_data::kitti::Split::Test).unwrap();
     let batch = batcher.try_batch(vec![test.get(0, 0).unwrap()], &device).unwrap();
     let rule = config.evaluation.count_rule;
     let (_, ex_a) = fine.valid().correspondences(batch.input.clone(), rule, 1);
     let (_, ex_b) = back.valid().correspondences(batch.input, rule, 1);
     assert_eq!(ex_a, ex_b, "imported weights give other correspondences");
+}
 
+#[test]
+fn register_reads_an_image_and_a_cloud_from_files() {
+    let _turn = one_at_a_time();
+    let TrainedRun { config, out, run, .. } = trained_run();
+    let device = Backend::Flex.device().unwrap();
+    let fine = cfi2p_train::eval::load_fine(config, Some(run), &device).unwrap();
+    let test = cfi2p_train::trainer::open_split(config, cfi2p_data::kitti::Split::Test).unwrap();
     // register one synthetic frame from files: image PNG, KITTI .bin cloud, intrinsics, GT
     let cfi2p_data::dataset::Dataset::Synthetic(synthetic) = &test else { panic!("synthetic") };
-    let frame = synthetic.frame(1).unwrap().camera_frame(1);
+    let frame = synthetic.camera_frame(1).unwrap();
     let img_path = out.join("frame.png");
     let rgb = &frame.image;
     image::RgbImage::from_raw(rgb.width as u32, rgb.height as u32, rgb.data.clone())
@@ -140,11 +201,12 @@ fn train_resume_fine_and_evaluate() {
     let intrinsics = [k[(0, 0)], k[(1, 1)], k[(0, 2)], k[(1, 2)]].map(f64::from);
     let reg_dir = out.join("register");
     let result = cfi2p_train::register::register(
-        &config,
+        config,
         &fine.valid(),
         &img_path,
         &bin_path,
         intrinsics,
+        None,
         Some(frame.sensor_to_camera),
         &reg_dir,
     )
@@ -158,10 +220,51 @@ fn train_resume_fine_and_evaluate() {
     let overlay = image::open(reg_dir.join("overlay.png")).unwrap();
     assert_eq!((overlay.width(), overlay.height()), (2 * 256, 64));
     assert!(reg_dir.join("pose.json").is_file());
+    // the same cloud in Velodyne-like axes (x forward, z up) with the axis swap as the prior:
+    // the network sees the same numbers (a signed permutation is exact), so the pose is the
+    // first one composed with the prior
+    let swap = nalgebra::Matrix3::new(0.0, -1.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0);
+    let swap: Rigid3<Lidar, Lidar> =
+        Rigid3::new(nalgebra::Rotation3::from_matrix_unchecked(swap), nalgebra::Vector3::zeros());
+    let swapped_path = out.join("frame-swapped.bin");
+    let bytes: Vec<u8> = frame
+        .points
+        .iter()
+        .flat_map(|p| [p[2], -p[0], -p[1], 0.5])
+        .flat_map(f32::to_le_bytes)
+        .collect();
+    std::fs::write(&swapped_path, bytes).unwrap();
+    let prior: Rigid3<Lidar, Camera> = Rigid3::identity() * swap;
+    let swapped = cfi2p_train::register::register(
+        config,
+        &fine.valid(),
+        &img_path,
+        &swapped_path,
+        intrinsics,
+        Some(prior),
+        Some(frame.sensor_to_camera * swap),
+        &out.join("register-swapped"),
+    )
+    .unwrap();
+    assert_eq!(swapped.correspondences, result.correspondences);
+    let expected =
+        (Rigid3::<Lidar, Camera>::from_matrix4(&pose_matrix(&result)).unwrap() * swap).to_matrix4();
+    let got = pose_matrix(&swapped);
+    assert!((got - expected).abs().max() < 1e-9, "{got} vs {expected}");
+    let (e0, e1) = (result.errors.unwrap(), swapped.errors.unwrap());
+    // RTE and the geodesic angle do not depend on the cloud's axes (the paper's Euler-angle RRE
+    // does: the relative rotation is conjugated by the swap)
+    assert!((e0.rte_m - e1.rte_m).abs() < 1e-6, "{} vs {}", e0.rte_m, e1.rte_m);
+    assert!((e0.rre_geodesic_deg - e1.rre_geodesic_deg).abs() < 1e-6);
     // a cloud in an unknown format is a clear error
     let err = cfi2p_train::register::read_cloud(&out.join("frame.png")).unwrap_err().to_string();
     assert!(err.contains("unknown cloud format"), "{err}");
+}
 
+#[test]
+fn evaluation_writes_the_tables_and_the_baselines() {
+    let _turn = one_at_a_time();
+    let TrainedRun { config, out, run: run_a, .. } = trained_run();
     // evaluation writes the tables' data
     let eval_dir = out.join("eval");
     let options = EvalOptions {
@@ -172,7 +275,7 @@ fn train_resume_fine_and_evaluate() {
         backend: Backend::Flex,
         quiet: true,
     };
-    let (summary, pairs) = evaluate(&config, &options).unwrap();
+    let (summary, pairs) = evaluate(config, &options).unwrap();
     assert_eq!(summary.metrics.pose.n_pairs, 2);
     assert_eq!(pairs.len(), 2);
     for file in [
@@ -204,16 +307,32 @@ fn train_resume_fine_and_evaluate() {
         assert!((t - rte).abs() < 1e-5, "{t} vs {rte}");
         assert!(pair.oracle.is_some() || pair.num_correspondences < 4, "{pair:?}");
     }
+}
 
+#[test]
+fn a_checkpoint_of_another_architecture_is_refused() {
+    let _turn = one_at_a_time();
+    let TrainedRun { config, run: run_a, .. } = trained_run();
+    let device = Backend::Flex.device().unwrap();
     // a checkpoint of another architecture is refused with the differing key
     let mut other = config.clone();
     other.model.overrides.insert("num_ca_layer_fine".into(), 2.into());
-    let err = cfi2p_train::eval::load_fine(&other, Some(&run_a), &device).unwrap_err().to_string();
+    let err = cfi2p_train::eval::load_fine(&other, Some(run_a), &device).unwrap_err().to_string();
     assert!(err.contains("num_ca_layer_fine"), "{err}");
     // a coarse checkpoint where a fine one is needed is named as such
-    let err = cfi2p_train::eval::load_fine(&config, Some(&run_a.join("coarse")), &device)
+    let err = cfi2p_train::eval::load_fine(config, Some(&run_a.join("coarse")), &device)
         .unwrap_err()
         .to_string();
     assert!(err.contains("not a FineI2PConfig"), "{err}");
-    std::fs::remove_dir_all(&out).ok();
+}
+
+/// The 4×4 matrix of a `pose.json` result.
+fn pose_matrix(r: &cfi2p_train::register::RegistrationResult) -> nalgebra::Matrix4<f64> {
+    let (m, t) = (r.rotation, r.translation);
+    nalgebra::Matrix4::new(
+        m[0][0], m[0][1], m[0][2], t[0], //
+        m[1][0], m[1][1], m[1][2], t[1], //
+        m[2][0], m[2][1], m[2][2], t[2], //
+        0.0, 0.0, 0.0, 1.0,
+    )
 }

@@ -80,15 +80,24 @@ pub fn read_cloud(path: &Path) -> Result<Vec<[f32; 3]>> {
 
 /// Registers `image` (full resolution, intrinsics `fx, fy, cx, cy` in its pixels) against
 /// `cloud`; writes `pose.json` and `overlay.png` into `out_dir`.
+///
+/// `prior` is a rough cloud → camera pose (a nominal mounting, the last frame's pose): the
+/// network is trained on clouds in camera axes (y down, z forward) up to a perturbation about
+/// the vertical axis, so a cloud in another sensor's axes (KITTI's Velodyne: x forward, z up) is
+/// first mapped with the prior, and the returned pose is the refinement composed with it.
+/// `None` feeds the cloud as it is.
+#[allow(clippy::too_many_arguments)]
 pub fn register(
     config: &ExperimentConfig,
     model: &cfi2p_model::fine::FineI2P,
     image: &Path,
     cloud: &Path,
     intrinsics: [f64; 4],
+    prior: Option<Rigid3<Lidar, Camera>>,
     gt: Option<Rigid3<Lidar, Camera>>,
     out_dir: &Path,
 ) -> Result<RegistrationResult> {
+    let prior = prior.unwrap_or_else(Rigid3::identity);
     let t0 = Instant::now();
     let rgb = RgbImage::load(image).map_err(TrainError::Data)?;
     let points = read_cloud(cloud)?;
@@ -102,7 +111,7 @@ pub fn register(
         },
         image: rgb,
         points,
-        sensor_to_camera: Rigid3::identity(),
+        sensor_to_camera: prior,
         intrinsics_f32: Matrix3::new(fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0),
         image_path: image.to_path_buf(),
         cloud_path: cloud.to_path_buf(),
@@ -131,7 +140,9 @@ pub fn register(
                 ))
             })?;
     let pnp_ms = t2.elapsed().as_secs_f64() * 1e3;
-    let pose: Rigid3<Lidar, Camera> = Rigid3::from_isometry(solved.pose);
+    // the network's cloud is in the prior's camera frame: PnP refines that frame into the camera
+    let refinement: Rigid3<Camera, Camera> = Rigid3::from_isometry(solved.pose);
+    let pose: Rigid3<Lidar, Camera> = refinement * prior;
     let m = pose.to_matrix4();
     let result = RegistrationResult {
         rotation: std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)])),
@@ -144,14 +155,17 @@ pub fn register(
     std::fs::create_dir_all(out_dir).map_err(|e| TrainError::io(out_dir, e))?;
     let json = serde_json::to_vec_pretty(&result).expect("result serialises");
     crate::checkpoint::write_atomic(&out_dir.join("pose.json"), &json)?;
-    overlay(&sample, &pose, gt.as_ref(), &ex.pts3d, &ex.pts2d, &out_dir.join("overlay.png"))?;
+    let gt_refinement = gt.map(|g| g * prior.inverse());
+    let overlay_path = out_dir.join("overlay.png");
+    overlay(&sample, &refinement, gt_refinement.as_ref(), &ex.pts3d, &ex.pts2d, &overlay_path)?;
     Ok(result)
 }
 
+/// `pose` and `gt` map the network's cloud (the prior's camera frame) into the camera.
 fn overlay(
     sample: &cfi2p_data::Sample,
-    pose: &Rigid3<Lidar, Camera>,
-    gt: Option<&Rigid3<Lidar, Camera>>,
+    pose: &Rigid3<Camera, Camera>,
+    gt: Option<&Rigid3<Camera, Camera>>,
     pts3d: &[[f32; 3]],
     pts2d: &[[f32; 2]],
     path: &Path,

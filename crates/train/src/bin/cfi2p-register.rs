@@ -1,5 +1,5 @@
 //! `cfi2p-register --checkpoint CKPT --image IMG --cloud CLOUD --intrinsics fx,fy,cx,cy
-//! [--gt-pose FILE] [--out DIR]`: the pose of one image against one point cloud (JSON) and an
+//! [--prior-pose FILE] [--gt-pose FILE] [--out DIR]`: the pose of one image against one point cloud (JSON) and an
 //! overlay PNG (cloud projected with the estimate | correspondences, green/red against the GT).
 
 use std::path::PathBuf;
@@ -32,6 +32,11 @@ struct Args {
     /// Ground-truth cloud → camera pose: 12 (3×4) or 16 (4×4) numbers.
     #[arg(long)]
     gt_pose: Option<PathBuf>,
+    /// A rough cloud → camera pose (same format), applied before the network: the models are
+    /// trained on clouds in camera axes up to a yaw and a ground-plane shift, so a LiDAR cloud
+    /// needs at least the nominal mounting rotation.
+    #[arg(long)]
+    prior_pose: Option<PathBuf>,
     /// Experiment config (default: the `config.toml` of the checkpoint's run).
     #[arg(long)]
     config: Option<PathBuf>,
@@ -43,12 +48,8 @@ struct Args {
     backend: Backend,
 }
 
-// mimalloc with freed pages kept mapped (see cfi2p_model::alloc)
-cfi2p_model::global_allocator!();
-
 fn main() -> anyhow::Result<()> {
-    cfi2p_model::alloc::keep_freed_pages();
-    cfi2p_model::threads::main_thread_joins_pool().context("building the CPU thread pool")?;
+    cfi2p_runtime::start().context("building the CPU thread pool")?;
     let args = Args::parse();
     let config_path = match &args.config {
         Some(p) => p.clone(),
@@ -65,7 +66,9 @@ fn main() -> anyhow::Result<()> {
     let device = args.backend.device()?;
     let model = load_fine(&config, Some(&args.checkpoint), &device)?.valid();
     let gt = args.gt_pose.as_ref().map(read_pose).transpose()?;
-    let r = register(&config, &model, &args.image, &args.cloud, args.intrinsics, gt, &args.out)?;
+    let prior = args.prior_pose.as_ref().map(read_pose).transpose()?;
+    let (image, cloud) = (&args.image, &args.cloud);
+    let r = register(&config, &model, image, cloud, args.intrinsics, prior, gt, &args.out)?;
     println!("{}", serde_json::to_string_pretty(&r)?);
     println!("wrote {}/pose.json and overlay.png", args.out.display());
     Ok(())
