@@ -1,6 +1,6 @@
 //! Micro-benchmark of the targets (and, for scale, the losses) at KITTI sizes.
 //!
-//! `RAYON_NUM_THREADS=1 cargo bench -p cfi2p-supervision --bench targets` — the target builders
+//! `RAYON_NUM_THREADS=1 cargo bench --workspace --bench targets` — the target builders
 //! are single-threaded; the variable pins Burn's pool for the loss rows. Prints the median (and
 //! minimum) over repeats; no assertion, the budget (< 5 ms per target on one core) is read off.
 

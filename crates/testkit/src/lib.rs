@@ -26,8 +26,11 @@ pub fn shared_dir() -> Option<PathBuf> {
     if dir.is_dir() {
         return Some(dir);
     }
-    let ci = std::env::var("CI").map(|v| v == "true" || v == "1").unwrap_or(false);
-    assert!(!ci, "shared folder {} not found (set CFI2P_SHARED); required under CI", dir.display());
+    assert!(
+        !under_ci(),
+        "shared folder {} not found (set CFI2P_SHARED); required under CI",
+        dir.display()
+    );
     eprintln!("skipping: shared folder {} not found (set CFI2P_SHARED)", dir.display());
     None
 }
@@ -47,10 +50,14 @@ pub fn parity_dir() -> Option<PathBuf> {
     if dir.is_dir() {
         return Some(dir);
     }
-    let ci = std::env::var("CI").map(|v| v == "true" || v == "1").unwrap_or(false);
-    assert!(!ci, "parity folder {} not found; required under CI", dir.display());
+    assert!(!under_ci(), "parity folder {} not found; required under CI", dir.display());
     eprintln!("skipping: parity folder {} not found", dir.display());
     None
+}
+
+/// Whether this is a CI run (`CI=true` or `CI=1`), where a missing shared folder fails.
+fn under_ci() -> bool {
+    std::env::var("CI").is_ok_and(|v| v == "true" || v == "1")
 }
 
 /// The workspace root: the nearest folder above this crate whose `Cargo.toml` is a workspace.
