@@ -86,7 +86,6 @@ pub fn read_cloud(path: &Path) -> Result<Vec<[f32; 3]>> {
 /// the vertical axis, so a cloud in another sensor's axes (KITTI's Velodyne: x forward, z up) is
 /// first mapped with the prior, and the returned pose is the refinement composed with it.
 /// `None` feeds the cloud as it is.
-#[allow(clippy::too_many_arguments)]
 pub fn register(
     config: &ExperimentConfig,
     model: &cfi2p_model::fine::FineI2P,
