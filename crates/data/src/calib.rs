@@ -210,6 +210,37 @@ pub(crate) fn rows_3x4_to_matrix4(rows: &[f32; 12]) -> Matrix4<f64> {
     m
 }
 
+/// The calibrations of a dataset's sequences, each file read once (both KITTI layouts).
+#[derive(Debug, Clone, Default)]
+pub struct CalibCache {
+    calibs: std::collections::BTreeMap<u32, KittiCalib>,
+}
+
+impl CalibCache {
+    /// The calibration of `sequence`, read from `path` the first time and cached.
+    pub fn get(&mut self, sequence: u32, path: impl AsRef<Path>) -> Result<&KittiCalib, DataError> {
+        match self.calibs.entry(sequence) {
+            std::collections::btree_map::Entry::Occupied(entry) => Ok(entry.into_mut()),
+            std::collections::btree_map::Entry::Vacant(entry) => {
+                Ok(entry.insert(KittiCalib::from_file(path.as_ref())?))
+            }
+        }
+    }
+
+    /// The cached calibration, or a fresh read of `path` when [`Self::get`] has not cached it
+    /// (loaders share `&self` across threads).
+    pub fn get_shared(
+        &self,
+        sequence: u32,
+        path: impl AsRef<Path>,
+    ) -> Result<std::borrow::Cow<'_, KittiCalib>, DataError> {
+        match self.calibs.get(&sequence) {
+            Some(calib) => Ok(std::borrow::Cow::Borrowed(calib)),
+            None => KittiCalib::from_file(path.as_ref()).map(std::borrow::Cow::Owned),
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -8,12 +8,11 @@
 //!                                        float32 (7, M), Fortran order: x y z i nx ny nz
 //! ```
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::calib::{KittiCalib, KittiCamera};
+use crate::calib::{CalibCache, KittiCalib, KittiCamera};
 use crate::npy::NpyArray;
 use crate::process::CameraFrame;
 use crate::{DataError, DatasetKind, RgbImage, SampleId};
@@ -133,13 +132,13 @@ impl KittiSplits {
 #[derive(Debug, Clone)]
 pub struct KittiNpyLayout {
     pub root: PathBuf,
-    calibs: BTreeMap<u32, KittiCalib>,
+    calibs: CalibCache,
 }
 
 impl KittiNpyLayout {
     /// A layout rooted at `root` (the folder holding `calib/` and the two `*_npy/` folders).
     pub fn new(root: impl Into<PathBuf>) -> Self {
-        Self { root: root.into(), calibs: BTreeMap::new() }
+        Self { root: root.into(), calibs: CalibCache::default() }
     }
 
     pub fn calib_path(&self, sequence: u32) -> PathBuf {
@@ -172,19 +171,13 @@ impl KittiNpyLayout {
 
     /// The calibration of a sequence, read once and cached.
     pub fn calib(&mut self, sequence: u32) -> Result<&KittiCalib, DataError> {
-        if !self.calibs.contains_key(&sequence) {
-            let calib = KittiCalib::from_file(self.calib_path(sequence))?;
-            self.calibs.insert(sequence, calib);
-        }
-        Ok(&self.calibs[&sequence])
+        let path = self.calib_path(sequence);
+        self.calibs.get(sequence, path)
     }
 
     /// The cached calibration, or a fresh read when [`Self::calib`] has not cached it.
     fn calib_shared(&self, sequence: u32) -> Result<std::borrow::Cow<'_, KittiCalib>, DataError> {
-        match self.calibs.get(&sequence) {
-            Some(calib) => Ok(std::borrow::Cow::Borrowed(calib)),
-            None => KittiCalib::from_file(self.calib_path(sequence)).map(std::borrow::Cow::Owned),
-        }
+        self.calibs.get_shared(sequence, self.calib_path(sequence))
     }
 
     /// Loads one frame: the npy image, the first three rows of the npy cloud (Velodyne frame),

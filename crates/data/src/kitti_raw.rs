@@ -12,7 +12,7 @@
 //! point), as Open3D's `voxel_down_sample` and the reference's cKDTree do. Normals (unused by
 //! the model) are optional: [`KittiRawLayout::preprocessed_cloud`].
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::HashMap;
 use std::hash::{BuildHasherDefault, Hasher};
 use std::path::{Path, PathBuf};
 
@@ -21,7 +21,7 @@ use cfi2p_geometry::frames::{Camera, World};
 use nalgebra::{Matrix3, SymmetricEigen, Vector3};
 use rayon::prelude::*;
 
-use crate::calib::KittiCalib;
+use crate::calib::{CalibCache, KittiCalib};
 use crate::kitti::{KittiSampleRef, NpyCloud, count_files};
 use crate::process::CameraFrame;
 use crate::{DataError, DatasetKind, RgbImage, SampleId};
@@ -283,13 +283,17 @@ pub struct KittiRawLayout {
     pub root: PathBuf,
     /// Voxel size of the down-sampling (`None`: use the raw scan).
     pub voxel_size: Option<f64>,
-    calibs: BTreeMap<u32, KittiCalib>,
+    calibs: CalibCache,
 }
 
 impl KittiRawLayout {
     /// A layout with the reference's 0.1 m voxels.
     pub fn new(root: impl Into<PathBuf>) -> Self {
-        Self { root: root.into(), voxel_size: Some(REFERENCE_VOXEL_SIZE), calibs: BTreeMap::new() }
+        Self {
+            root: root.into(),
+            voxel_size: Some(REFERENCE_VOXEL_SIZE),
+            calibs: CalibCache::default(),
+        }
     }
 
     pub fn sequence_dir(&self, sequence: u32) -> PathBuf {
@@ -321,19 +325,13 @@ impl KittiRawLayout {
 
     /// The calibration of a sequence, read once and cached.
     pub fn calib(&mut self, sequence: u32) -> Result<&KittiCalib, DataError> {
-        if !self.calibs.contains_key(&sequence) {
-            let calib = KittiCalib::from_file(self.calib_path(sequence))?;
-            self.calibs.insert(sequence, calib);
-        }
-        Ok(&self.calibs[&sequence])
+        let path = self.calib_path(sequence);
+        self.calibs.get(sequence, path)
     }
 
     /// The cached calibration, or a fresh read when [`Self::calib`] has not cached it.
     fn calib_shared(&self, sequence: u32) -> Result<std::borrow::Cow<'_, KittiCalib>, DataError> {
-        match self.calibs.get(&sequence) {
-            Some(calib) => Ok(std::borrow::Cow::Borrowed(calib)),
-            None => KittiCalib::from_file(self.calib_path(sequence)).map(std::borrow::Cow::Owned),
-        }
+        self.calibs.get_shared(sequence, self.calib_path(sequence))
     }
 
     /// The ground-truth poses of a sequence, `None` when `poses/SS.txt` is absent.
