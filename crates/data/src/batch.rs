@@ -6,6 +6,7 @@ use rand::seq::SliceRandom;
 use rand_pcg::Pcg64;
 
 use crate::dataset::sample_seed;
+use crate::sampling::node_to_proxy;
 use crate::{DataError, Sample};
 
 /// `B` samples in the reference's PyTorch layouts, row-major.
@@ -26,6 +27,9 @@ pub struct SampleBatch {
     pub node: Vec<f32>,
     /// `[B, N]` nearest node of each point (reference `pt2node`).
     pub pt2node: Vec<i64>,
+    /// `[B, M]` nearest of the first `N_q` nodes for every node ([`node_to_proxy`]; the
+    /// reference computes it inside the network).
+    pub node2proxy: Vec<i64>,
     /// `[B, 3, 3]` 1/4-scale intrinsics (reference `K`).
     pub k: Vec<f32>,
     /// `[B, 4, 4]` ground-truth pose perturbed → camera (reference `P`).
@@ -39,8 +43,9 @@ pub struct SampleBatch {
 }
 
 impl SampleBatch {
-    /// Stacks samples of equal sizes; differing sizes are an error naming the sample.
-    pub fn collate(samples: &[Sample]) -> Result<Self, DataError> {
+    /// Stacks samples of equal sizes, grouping the nodes under the first `num_proxy` of them;
+    /// differing sizes, or fewer nodes than `num_proxy`, are an error naming the sample.
+    pub fn collate(samples: &[Sample], num_proxy: usize) -> Result<Self, DataError> {
         let first = samples.first().ok_or_else(|| DataError::Config("empty batch".into()))?;
         let (n, m, h, w) =
             (first.num_points(), first.num_nodes(), first.img_height, first.img_width);
@@ -56,6 +61,12 @@ impl SampleBatch {
                 )));
             }
         }
+        if m < num_proxy {
+            return Err(DataError::Config(format!(
+                "sample {:?} has {m} nodes, fewer than the model's {num_proxy} proxies",
+                first.id
+            )));
+        }
         let b = samples.len();
         let mut batch = SampleBatch {
             batch_size: b,
@@ -67,6 +78,7 @@ impl SampleBatch {
             pc: Vec::with_capacity(b * 3 * n),
             node: Vec::with_capacity(b * 3 * m),
             pt2node: Vec::with_capacity(b * n),
+            node2proxy: Vec::with_capacity(b * m),
             k: Vec::with_capacity(b * 9),
             p: Vec::with_capacity(b * 16),
             pc_mask: Vec::with_capacity(b * n),
@@ -82,6 +94,9 @@ impl SampleBatch {
                 batch.node.extend(s.pcd_nodes.iter().map(|p| p[c]));
             }
             batch.pt2node.extend(s.pcd_node_indices.iter().map(|&i| i as i64));
+            batch
+                .node2proxy
+                .extend(node_to_proxy(&s.pcd_nodes, num_proxy).iter().map(|&j| j as i64));
             batch.k.extend((0..9).map(|i| s.intrinsics_f32[(i / 3, i % 3)]));
             batch.p.extend((0..16).map(|i| s.gt_pose_f32[(i / 4, i % 4)]));
             batch.pc_mask.extend_from_slice(&s.pcd_masks);
@@ -116,7 +131,7 @@ mod tests {
         let dataset =
             SyntheticDataset::new(SyntheticConfig::tiny(), tiny_processing(), Split::Val, 2, 5);
         let samples = dataset.get_many(&[0, 1], 0).unwrap();
-        let batch = SampleBatch::collate(&samples).unwrap();
+        let batch = SampleBatch::collate(&samples, 16).unwrap();
         let (n, m) = (batch.num_points, batch.num_nodes);
         assert_eq!((batch.batch_size, n, m), (2, 4096, 128));
         assert_eq!(batch.img.len(), 2 * 3 * 64 * 256);
@@ -127,11 +142,16 @@ mod tests {
         assert_eq!(batch.k[9 + 2], samples[1].intrinsics_f32[(0, 2)]);
         assert_eq!(batch.p[16 + 3], samples[1].gt_pose_f32[(0, 3)]);
         assert_eq!(batch.pt2node[n + 11], samples[1].pcd_node_indices[11] as i64);
+        let n2p = node_to_proxy(&samples[1].pcd_nodes, 16);
+        assert_eq!(batch.node2proxy[m..], n2p.iter().map(|&j| j as i64).collect::<Vec<_>>()[..]);
 
         let mut odd = samples[1].clone();
         odd.pcd_points.pop();
-        assert!(SampleBatch::collate(&[samples[0].clone(), odd]).is_err());
-        assert!(SampleBatch::collate(&[]).is_err());
+        assert!(SampleBatch::collate(&[samples[0].clone(), odd], 16).is_err());
+        assert!(SampleBatch::collate(&[], 16).is_err());
+        // more proxies than nodes
+        let err = SampleBatch::collate(&samples, m + 1).unwrap_err().to_string();
+        assert!(err.contains("fewer than the model's"), "{err}");
     }
 
     #[test]

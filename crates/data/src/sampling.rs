@@ -1,5 +1,5 @@
-//! Point resampling (spec §1.4 step 4), farthest point sampling (step 12) and the point→node
-//! nearest-neighbour assignment (step 13).
+//! Point resampling (spec §1.4 step 4), farthest point sampling (step 12), the point→node
+//! nearest-neighbour assignment (step 13) and the node→proxy one (the model's, spec §2.3 step 4).
 
 use kiddo::{ImmutableKdTree, SquaredEuclidean};
 
@@ -89,7 +89,7 @@ pub fn farthest_point_sampling(points: &[[f64; 3]], k: usize, start: usize) -> V
 }
 
 /// The index of the nearest node of every point (1-NN, squared Euclidean), as the reference's
-/// `cKDTree(node).query(pc, k=1)`.
+/// `cKDTree(node).query(pc, k=1)`: the point-to-node grouping of the paper's Eq. 6.
 ///
 /// # Shapes
 /// - `points`: `[N, 3]`, `nodes`: `[M, 3]` (same frame), result `[N]` with values `< M`.
@@ -106,6 +106,34 @@ pub fn nearest_node_indices(points: &[[f64; 3]], nodes: &[[f64; 3]]) -> Vec<u32>
         .collect()
 }
 
+/// Index of the nearest of the first `num_proxy` nodes for every node: the map that groups the
+/// points into the paper's sets `G_j` of Eq. 6 (`set = node2proxy[pt2node]`).
+///
+/// The reference computes it inside the network, in float32, as the first minimum of
+/// `sqrt(Σ d²)`; this is the same formula, so ties break the same way. It is computed once per
+/// sample here, and the batch carries it to both the targets and the model (the model's
+/// `ops::nearest_indices` is the test oracle).
+///
+/// # Shapes
+/// - `nodes`: `[M, 3]` in FPS order; result `[M]`, values in `0..min(num_proxy, M)`.
+pub fn node_to_proxy(nodes: &[[f32; 3]], num_proxy: usize) -> Vec<u32> {
+    let proxies = &nodes[..num_proxy.min(nodes.len())];
+    nodes
+        .iter()
+        .map(|n| {
+            let mut best = (f32::INFINITY, 0usize);
+            for (j, p) in proxies.iter().enumerate() {
+                let (dx, dy, dz) = (n[0] - p[0], n[1] - p[1], n[2] - p[2]);
+                let d = (dx * dx + dy * dy + dz * dz).sqrt();
+                if d < best.0 {
+                    best = (d, j);
+                }
+            }
+            best.1 as u32
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -114,6 +142,19 @@ mod tests {
     fn random_points(n: usize, seed: u64) -> Vec<[f64; 3]> {
         let mut rng = rand_pcg::Pcg64::seed_from_u64(seed);
         (0..n).map(|_| std::array::from_fn(|_| rng.random_range(-40.0..40.0))).collect()
+    }
+
+    #[test]
+    fn node_to_proxy_is_the_first_nearest_proxy() {
+        // nodes 0 and 1 are the proxies; node 2 is equidistant (first wins), node 3 nearer 1
+        let nodes = [[0.0f32, 0.0, 0.0], [2.0, 0.0, 0.0], [1.0, 0.0, 0.0], [1.5, 0.5, 0.0]];
+        assert_eq!(node_to_proxy(&nodes, 2), vec![0, 1, 0, 1]);
+        // a proxy is its own nearest proxy, whatever the cloud
+        let cloud: Vec<[f32; 3]> =
+            random_points(300, 5).iter().map(|p| p.map(|v| v as f32)).collect();
+        let map = node_to_proxy(&cloud, 40);
+        assert!((0..40).all(|j| map[j] == j as u32));
+        assert!(map.iter().all(|&j| j < 40));
     }
 
     #[test]

@@ -185,3 +185,21 @@ fn parity_with_the_reference_loader_sample() {
     eprintln!("parity pt2node          {mismatched} of {} differ", pt2node.len());
     assert_eq!(mismatched, 0, "pt2node");
 }
+
+/// The node → proxy map the reference computes inside its network (`coarse.safetensors`
+/// `node2proxy`) from the sample's nodes: the data crate computes it once per sample for the
+/// targets and the model.
+#[test]
+fn node_to_proxy_is_the_reference_map() {
+    let Some(parity_dir) = cfi2p_testkit::parity_dir() else { return };
+    let sample = Fixture::open(&parity_dir, "sample.safetensors");
+    let coarse = Fixture::open(&parity_dir, "coarse.safetensors");
+    let (node, shape) = sample.f32s("node"); // [3, M]
+    let m = shape[1];
+    let nodes: Vec<[f32; 3]> = (0..m).map(|j| [node[j], node[m + j], node[2 * m + j]]).collect();
+    let (expected, _) = coarse.i64s("node2proxy");
+    let num_proxy = coarse.shape("point_proxy_final")[0];
+    let ours: Vec<i64> =
+        cfi2p_data::sampling::node_to_proxy(&nodes, num_proxy).into_iter().map(i64::from).collect();
+    assert_eq!(ours, expected);
+}

@@ -100,10 +100,15 @@ mod tests {
         let (h, w) = (cfg.image.image_h, cfg.image.image_w);
         let pc = Tensor::<3>::random([b, 3, n], Distribution::Default, &device);
         let idx: Vec<i32> = (0..n).map(|k| (k % m) as i32).collect();
+        let node = pc.clone().narrow(2, 0, m);
         let input = CoarseInput {
             img: Tensor::<4>::random([b, 3, 4 * h, 4 * w], Distribution::Default, &device),
-            pc: pc.clone(),
-            node: pc.narrow(2, 0, m),
+            pc,
+            node2proxy: crate::ops::nearest_indices(
+                node.clone(),
+                node.clone().narrow(2, 0, cfg.point.num_proxy),
+            ),
+            node,
             pt2node: Tensor::from_data(TensorData::new(idx, [b, n]), &device),
         };
         let a = model.forward(input.clone()).log_assign.into_data();

@@ -7,7 +7,8 @@ use burn::module::Param;
 use burn::prelude::*;
 
 use crate::image::{ImageTransformer, ImageTransformerConfig};
-use crate::point::{PointTransformer, PointTransformerConfig, PointTransformerOutput};
+use crate::point::{PointInput, PointTransformer, PointTransformerConfig, PointTransformerTrace};
+use crate::trace::{Tape, Traced};
 use crate::transformer::{Block, BlockConfig};
 use cfi2p_kernels::log_optimal_transport;
 
@@ -108,6 +109,9 @@ pub struct CoarseInput {
     pub node: Tensor<3>,
     /// Nearest node of every point, `[B, N]`.
     pub pt2node: Tensor<2, Int>,
+    /// Nearest of the first P nodes (the proxies) for every node, `[B, M]`: the sets `G_j`
+    /// are `node2proxy[pt2node]` (the data crate's `SampleBatch::node2proxy`).
+    pub node2proxy: Tensor<2, Int>,
 }
 
 /// What the coarse forward leaves for the fine stage and the losses.
@@ -119,8 +123,6 @@ pub struct CoarseOutput {
     pub pt_feat: Tensor<3>,
     /// Node features, `[B, D, M]`.
     pub node_feat: Tensor<3>,
-    /// Nearest proxy of every node, `[B, M]`.
-    pub node2proxy: Tensor<2, Int>,
     /// Pixel proxies after the interaction, `[B, I, D]`.
     pub img_proxy: Tensor<3>,
     /// Point proxies after the interaction, `[B, P, D]`.
@@ -140,8 +142,10 @@ pub struct CoarseTrace {
     pub pixel_embed: Tensor<3>,
     /// After each image self-attention block `[B, I, D]`.
     pub pixel_proxy_sa: Vec<Tensor<3>>,
-    /// The point branch with its own trace.
-    pub point: PointTransformerOutput,
+    /// The point branch's intermediates.
+    pub point: PointTransformerTrace,
+    /// Point proxies before the interaction rounds, `[B, P, D]`.
+    pub point_proxy_init: Tensor<3>,
     /// Pixel proxies after `p2i_ca_layers[r]`.
     pub round_img_after_p2i: Vec<Tensor<3>>,
     /// Point proxies after `i2p_ca_layers[r]`.
@@ -186,22 +190,19 @@ impl CoarseI2P {
     /// # Shapes
     /// See [`CoarseInput`] and [`CoarseOutput`].
     pub fn forward(&self, input: CoarseInput) -> CoarseOutput {
-        self.forward_inner(input, false).0
+        self.run(input, Tape::Off).0
     }
+}
 
-    /// [`CoarseI2P::forward`] keeping every intermediate of `coarse.safetensors`.
-    pub fn forward_traced(&self, input: CoarseInput) -> (CoarseOutput, CoarseTrace) {
-        let (out, trace) = self.forward_inner(input, true);
-        (out, trace.expect("traced forward"))
-    }
+impl Traced for CoarseI2P {
+    type Input = CoarseInput;
+    type Output = CoarseOutput;
+    /// Every intermediate of `coarse.safetensors`.
+    type Trace = CoarseTrace;
 
-    fn forward_inner(
-        &self,
-        input: CoarseInput,
-        trace: bool,
-    ) -> (CoarseOutput, Option<CoarseTrace>) {
-        let CoarseInput { img, pc, node, pt2node } = input;
-        // 1. pixel proxies
+    fn run(&self, input: CoarseInput, tape: Tape) -> (CoarseOutput, Option<CoarseTrace>) {
+        let CoarseInput { img, pc, node, pt2node, node2proxy } = input;
+        // 1. pixel proxies (patches, then Eq. 8 self-attention)
         let emb = &self.img_transformer.embeddings;
         let img_feat = emb.mini_resnet.forward(img);
         let patch_conv_out = emb.patch_conv(img_feat.clone());
@@ -210,34 +211,26 @@ impl CoarseI2P {
         let mut pixel_proxy_sa = Vec::new();
         for block in &self.img_transformer.sa_encoder_layers {
             img_proxy = block.forward(img_proxy.clone(), img_proxy);
-            if trace {
-                pixel_proxy_sa.push(img_proxy.clone());
-            }
+            tape.push(&mut pixel_proxy_sa, &img_proxy);
         }
-        // 2. point proxies (two-level hierarchy)
-        let point = if trace {
-            self.pt_transformer.forward_traced(pc, node, pt2node)
-        } else {
-            self.pt_transformer.forward(pc, node, pt2node)
-        };
+        // 2. point proxies (two-level hierarchy, Eq. 6–8)
+        let (point, point_trace) =
+            self.pt_transformer.run(PointInput { pc, node, pt2node, node2proxy }, tape);
         let mut pt_proxy = point.proxy.clone();
+        let point_proxy_init = tape.keep(|| pt_proxy.clone());
         // 3. interaction rounds (cross, cross, self, self)
         let mut states: [Vec<Tensor<3>>; 4] = Default::default();
         for r in 0..self.p2i_ca_layers.len() {
             img_proxy = self.p2i_ca_layers[r].forward(img_proxy, pt_proxy.clone());
-            let after_p2i = img_proxy.clone();
+            tape.push(&mut states[0], &img_proxy);
             pt_proxy = self.i2p_ca_layers[r].forward(pt_proxy, img_proxy.clone());
-            let after_i2p = pt_proxy.clone();
+            tape.push(&mut states[1], &pt_proxy);
             img_proxy = self.img_sa_layers[r].forward(img_proxy.clone(), img_proxy);
+            tape.push(&mut states[2], &img_proxy);
             pt_proxy = self.pt_sa_layers[r].forward(pt_proxy.clone(), pt_proxy);
-            if trace {
-                states[0].push(after_p2i);
-                states[1].push(after_i2p);
-                states[2].push(img_proxy.clone());
-                states[3].push(pt_proxy.clone());
-            }
+            tape.push(&mut states[3], &pt_proxy);
         }
-        // 4. scores and OT
+        // 4. scores D (Eq. 9) and the log-domain OT
         let d = img_proxy.dims()[2];
         let scores_raw = img_proxy
             .clone()
@@ -248,15 +241,14 @@ impl CoarseI2P {
 
         let out = CoarseOutput {
             img_feat,
-            pt_feat: point.embeddings.pt_feat.clone(),
-            node_feat: point.embeddings.node_feat.clone(),
-            node2proxy: point.embeddings.node2proxy.clone(),
+            pt_feat: point.embeddings.pt_feat,
+            node_feat: point.embeddings.node_feat,
             img_proxy,
             pt_proxy,
             scores_raw,
             log_assign,
         };
-        let trace = trace.then(|| {
+        let trace = point_trace.map(|point| {
             let [round_img_after_p2i, round_pt_after_i2p, round_img_after_sa, round_pt_after_sa] =
                 states;
             CoarseTrace {
@@ -264,6 +256,7 @@ impl CoarseI2P {
                 pixel_embed,
                 pixel_proxy_sa,
                 point,
+                point_proxy_init: point_proxy_init.expect("kept with the point trace"),
                 round_img_after_p2i,
                 round_pt_after_i2p,
                 round_img_after_sa,
@@ -302,6 +295,7 @@ mod tests {
         let input = CoarseInput {
             img: Tensor::<4>::random([b, 3, 4 * h, 4 * w], Distribution::Default, &device),
             pc,
+            node2proxy: crate::ops::nearest_indices(node.clone(), node.clone().narrow(2, 0, p)),
             node,
             pt2node: Tensor::from_data(TensorData::new(idx, [b, n]), &device),
         };
@@ -309,7 +303,6 @@ mod tests {
         assert_eq!(out.img_feat.dims(), [b, d, h, w]);
         assert_eq!(out.pt_feat.dims(), [b, d, n]);
         assert_eq!(out.node_feat.dims(), [b, d, m]);
-        assert_eq!(out.node2proxy.dims(), [b, m]);
         assert_eq!(out.img_proxy.dims(), [b, i, d]);
         assert_eq!(out.pt_proxy.dims(), [b, p, d]);
         assert_eq!(out.scores_raw.dims(), [b, i, p]);

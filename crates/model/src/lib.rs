@@ -27,9 +27,11 @@ pub mod fine;
 pub mod image;
 pub mod ops;
 pub mod point;
+pub mod trace;
 pub mod transformer;
 pub mod weights;
 
 pub use backend::Backend;
 pub use coarse::{CoarseI2P, CoarseI2PConfig, CoarseOutput};
+pub use trace::{Tape, Traced};
 pub use weights::{LoadReport, StateDict, WeightError};

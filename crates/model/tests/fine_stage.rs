@@ -2,7 +2,8 @@
 //! candidates, and the frozen coarse model's mode.
 
 use burn::prelude::*;
-use cfi2p_model::fine::{Candidates, CountRule, FineI2P, SamplingReplay};
+use cfi2p_model::Traced;
+use cfi2p_model::fine::{Candidates, CountRule, FineI2P, FineRequest, SamplingReplay};
 use cfi2p_testkit::model::{random_fine_input, tiny_fine_config};
 
 #[test]
@@ -22,14 +23,22 @@ fn tiny_forward_shapes_both_candidate_sources() {
     gt[ni * np + 1] = 0.25;
     let gt = Tensor::<3>::from_data(TensorData::new(gt, [b, ni, np]), &device);
     let candidates = Candidates::GroundTruth { scores_gt: gt.clone(), num_map: gt };
-    let out = model.forward(input.clone(), &candidates, &SamplingReplay::default());
+    let request = FineRequest {
+        input: input.clone(),
+        candidates: candidates.clone(),
+        replay: SamplingReplay::default(),
+    };
+    let (out, trace) = model.forward_traced(request);
     let l = np + 1;
     let (pn, k, p) = (cfg.pt_sample_num, cfg.topk_proxy, cfg.coarse.image.patch_size);
     assert_eq!(out.sampling.b_idx.len(), l);
     assert_eq!(out.features.img_feat_fine.dims(), [b, d, h, w]);
     assert_eq!(out.features.pt_feat_fine.dims(), [b, d, n]);
-    assert_eq!(out.pix_in.dims(), [l, k * p * p, d]);
-    assert_eq!(out.pts_in.dims(), [l, pn, d]);
+    assert_eq!(trace.tokens.pix.dims(), [l, k * p * p, d]);
+    assert_eq!(trace.tokens.pts.dims(), [l, pn, d]);
+    // the plain forward gives the same OT as the traced one
+    let plain = model.forward(input.clone(), &candidates, &SamplingReplay::default());
+    assert_eq!(plain.fine_log_assign.into_data(), out.fine_log_assign.clone().into_data());
     assert_eq!(out.sampling.pixel_xy.dims(), [l, 2, k * p * p]);
     assert_eq!(out.sampling.point_3d.dims(), [l, 3, pn]);
     assert_eq!(out.fine_log_assign.dims(), [l, k * p * p + 1, pn + 1]);

@@ -1,12 +1,12 @@
 //! Coarse forward parity (fixture README §5): `weights.safetensors` (`coarse_model.*`) +
 //! `sample.safetensors` → every tensor of `coarse.safetensors`, in eval mode.
 
-use cfi2p_testkit::model::{assert_close, parity_file, sorted_rows};
+use cfi2p_testkit::model::{assert_close, node2proxy, parity_file, sorted_rows};
 
 use burn::prelude::*;
 use cfi2p_model::coarse::CoarseInput;
 use cfi2p_model::weights::load_state_dict;
-use cfi2p_model::{CoarseI2P, CoarseI2PConfig, StateDict};
+use cfi2p_model::{CoarseI2P, CoarseI2PConfig, StateDict, Traced};
 
 /// Every stored intermediate, relative to its largest |value| (issue acceptance: 1e-4; the
 /// fixtures' own float32-vs-float64 spread is ~1e-6 of the max, README §9).
@@ -25,11 +25,15 @@ pub fn coarse_model(weights: &StateDict, device: &Device) -> CoarseI2P {
     model
 }
 
+/// The sample's inputs; the node → proxy map (computed by the reference inside the network,
+/// by the data crate here) comes from the model crate's oracle, checked below.
 fn sample_input(sample: &StateDict, device: &Device) -> CoarseInput {
+    let node = sample.float::<2>("node", device).unwrap().unsqueeze_dim(0);
     CoarseInput {
         img: sample.float::<3>("img", device).unwrap().unsqueeze_dim(0),
         pc: sample.float::<2>("pc", device).unwrap().unsqueeze_dim(0),
-        node: sample.float::<2>("node", device).unwrap().unsqueeze_dim(0),
+        node2proxy: node2proxy(&node, CoarseI2PConfig::new().point.num_proxy),
+        node,
         pt2node: sample.int::<1>("pt2node", device).unwrap().unsqueeze_dim(0),
     }
 }
@@ -45,7 +49,9 @@ fn parity_coarse_forward() {
     };
     let device = Device::flex();
     let model = coarse_model(&weights, &device);
-    let (out, trace) = model.forward_traced(sample_input(&sample, &device));
+    let input = sample_input(&sample, &device);
+    let input_node2proxy = input.node2proxy.clone();
+    let (out, trace) = model.forward_traced(input);
     let check2 = |name: &str, ours: Tensor<2>| {
         assert_close(name, ours, fx.float::<2>(name, &device).unwrap(), ABS_TOL, REL_TOL);
     };
@@ -72,7 +78,7 @@ fn parity_coarse_forward() {
     check2("pixel_proxy_init", drop_b3(trace.pixel_proxy_sa.last().unwrap().clone()));
 
     // point branch
-    let pt = trace.point.embeddings.trace.as_ref().unwrap();
+    let pt = &trace.point.embeddings;
     let n512 = fx.shape("x_feat_raw_first512").unwrap()[1];
     check2("x_feat_raw_first512", first(pt.x_feat_raw.clone(), n512));
     check2("node_feat_raw", drop_b3(pt.node_feat_raw.clone()));
@@ -86,7 +92,7 @@ fn parity_coarse_forward() {
     check2("node_feat", drop_b3(out.node_feat.clone()));
     check2("proxy_feat_aa", drop_b3(pt.proxy_feat_aa.clone()));
     check3("point_proxy_sa", stack(&trace.point.sa_states));
-    check2("point_proxy_init", drop_b3(trace.point.proxy.clone()));
+    check2("point_proxy_init", drop_b3(trace.point_proxy_init.clone()));
 
     // kNN sets: identical except documented near-ties
     let [_, m, k] = pt.knn_idx.dims();
@@ -99,15 +105,9 @@ fn parity_coarse_forward() {
     for r in differing {
         assert!(gaps[r] < KNN_NEAR_TIE, "knn row {r} differs with gap {}", gaps[r]);
     }
-    // node2proxy: exact
-    let n2p = out
-        .node2proxy
-        .clone()
-        .reshape([m])
-        .into_data()
-        .convert::<i64>()
-        .try_to_vec::<i64>()
-        .unwrap();
+    // node2proxy (the oracle the data crate's map is tested against): exact
+    let n2p =
+        input_node2proxy.reshape([m]).into_data().convert::<i64>().try_to_vec::<i64>().unwrap();
     let n2p_ref = fx
         .int::<1>("node2proxy", &device)
         .unwrap()

@@ -2,16 +2,16 @@
 //! mode, replaying the recorded random patch fills (`top3_used`); and the test-time extraction
 //! from the stored inputs.
 
-use cfi2p_testkit::model::{assert_close, diff, parity_file};
+use cfi2p_testkit::model::{assert_close, diff, node2proxy, parity_file};
 
 use burn::prelude::*;
-use cfi2p_model::StateDict;
 use cfi2p_model::coarse::CoarseInput;
 use cfi2p_model::fine::{
-    Candidates, CountRule, ExtractionInput, FineI2P, FineI2PConfig, FineInput, SamplingReplay,
-    extract_correspondences,
+    Candidates, CountRule, ExtractionInput, FineI2P, FineI2PConfig, FineInput, FineRequest,
+    SamplingReplay, extract_correspondences,
 };
 use cfi2p_model::weights::load_state_dict;
+use cfi2p_model::{StateDict, Traced};
 
 /// Every stored intermediate, relative to its largest |value| (issue acceptance: 1e-4).
 const REL_TOL: f32 = 1e-4;
@@ -66,11 +66,13 @@ fn parity_fine_forward() {
     };
     let device = Device::flex();
     let model = fine_model(&weights, &device);
+    let node = sample.float::<2>("node", &device).unwrap().unsqueeze_dim(0);
     let input = FineInput {
         coarse: CoarseInput {
             img: sample.float::<3>("img", &device).unwrap().unsqueeze_dim(0),
             pc: sample.float::<2>("pc", &device).unwrap().unsqueeze_dim(0),
-            node: sample.float::<2>("node", &device).unwrap().unsqueeze_dim(0),
+            node2proxy: node2proxy(&node, model.coarse_model.pt_transformer.embeddings.num_proxy),
+            node,
             pt2node: sample.int::<1>("pt2node", &device).unwrap().unsqueeze_dim(0),
         },
         point_xy_float: sample.float::<2>("point_xy_float", &device).unwrap().unsqueeze_dim(0),
@@ -79,7 +81,8 @@ fn parity_fine_forward() {
     // patch fills are replayed
     let replay =
         SamplingReplay { pt_idx: None, top_patches: Some(ints(&fx, "top3_used")), seed: 0 };
-    let out = model.forward(input, &Candidates::Predicted, &replay);
+    let request = FineRequest { input: input.clone(), candidates: Candidates::Predicted, replay };
+    let (out, trace) = model.forward_traced(request);
     let f2 = |k: &str| fx.float::<2>(k, &device).unwrap();
     let f3 = |k: &str| fx.float::<3>(k, &device).unwrap();
     let drop_b3 = |t: Tensor<3>| {
@@ -92,7 +95,7 @@ fn parity_fine_forward() {
     };
 
     // (a)–(e) features
-    let feats = &out.features;
+    let feats = &trace.features;
     assert_close(
         "node_fused_conv0",
         drop_b3(feats.node_fused_conv0.clone()),
@@ -146,13 +149,13 @@ fn parity_fine_forward() {
     );
     assert_close(
         "img_feat_fine",
-        drop_b4(feats.img_feat_fine.clone()),
+        drop_b4(out.features.img_feat_fine.clone()),
         f3("img_feat_fine"),
         ABS_TOL,
         REL_TOL,
     );
     let n2048 = fx.shape("pt_feat_fine_first2048").unwrap()[1];
-    let pt_fine = drop_b3(feats.pt_feat_fine.clone().narrow(2, 0, n2048));
+    let pt_fine = drop_b3(out.features.pt_feat_fine.clone().narrow(2, 0, n2048));
     assert_close("pt_feat_fine_first2048", pt_fine, f2("pt_feat_fine_first2048"), ABS_TOL, REL_TOL);
 
     // (f) thresholded coarse scores and candidates
@@ -192,10 +195,7 @@ fn parity_fine_forward() {
         .sample(
             out.coarse_scores.clone(),
             &Candidates::Predicted,
-            sample.int::<1>("pt2node", &device).unwrap().unsqueeze_dim(0),
-            out.coarse.node2proxy.clone(),
-            sample.float::<2>("pc", &device).unwrap().unsqueeze_dim(0),
-            sample.float::<2>("point_xy_float", &device).unwrap().unsqueeze_dim(0),
+            &input,
             &rng_free,
             out.coarse.img_feat.dims()[3],
         )
@@ -217,14 +217,14 @@ fn parity_fine_forward() {
     let sub = |t: Tensor<3>| t.select(0, subset.clone());
     assert_close(
         "masked_subset_in_pix",
-        sub(out.pix_in.clone()),
+        sub(trace.tokens.pix.clone()),
         f3("masked_subset_in_pix"),
         ABS_TOL,
         REL_TOL,
     );
     assert_close(
         "masked_subset_in_pts",
-        sub(out.pts_in.clone()),
+        sub(trace.tokens.pts.clone()),
         f3("masked_subset_in_pts"),
         ABS_TOL,
         REL_TOL,
@@ -240,14 +240,14 @@ fn parity_fine_forward() {
     let f5 = |k: &str| fx.float::<5>(k, &device).unwrap();
     assert_close(
         "masked_subset_pix_states",
-        states(&out.pix_states),
+        states(&trace.matching.pix_states),
         f5("masked_subset_pix_states"),
         ABS_TOL,
         REL_TOL,
     );
     assert_close(
         "masked_subset_pts_states",
-        states(&out.pts_states),
+        states(&trace.matching.pts_states),
         f5("masked_subset_pts_states"),
         ABS_TOL,
         REL_TOL,
@@ -255,7 +255,7 @@ fn parity_fine_forward() {
     // (j) fine scores and OT
     assert_close_masked(
         "masked_subset_fine_scores_masked",
-        sub(out.fine_scores_masked.clone()),
+        sub(trace.fine_scores_masked.clone()),
         f3("masked_subset_fine_scores_masked"),
     );
     assert_close_masked("fine_log_ot", out.fine_log_assign.clone(), f3("fine_log_ot"));

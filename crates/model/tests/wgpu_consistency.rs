@@ -12,9 +12,9 @@
 use std::panic::{AssertUnwindSafe, catch_unwind};
 
 use burn::prelude::*;
-use cfi2p_model::Backend;
 use cfi2p_model::coarse::CoarseInput;
-use cfi2p_model::fine::{Candidates, FineInput, SamplingReplay};
+use cfi2p_model::fine::{Candidates, FineInput, FineRequest, SamplingReplay};
+use cfi2p_model::{Backend, Traced};
 use cfi2p_testkit::model::{random_fine_input, tiny_fine_config};
 
 /// f32 on two backends with different reduction orders, through 2 attention blocks, the
@@ -74,6 +74,7 @@ fn tiny_coarse_and_fine_forward_match_flex() {
             pc: x.coarse.pc.clone().to_device(&gpu),
             node: x.coarse.node.clone().to_device(&gpu),
             pt2node: x.coarse.pt2node.clone().to_device(&gpu),
+            node2proxy: x.coarse.node2proxy.clone().to_device(&gpu),
         },
         point_xy_float: x.point_xy_float.clone().to_device(&gpu),
     };
@@ -95,16 +96,24 @@ fn tiny_coarse_and_fine_forward_match_flex() {
         let t = Tensor::<3>::from_data(TensorData::new(gt.clone(), [b, ni, np]), device);
         Candidates::GroundTruth { scores_gt: t.clone(), num_map: t }
     };
-    let out_cpu = model_cpu.forward(input_cpu, &candidates(&cpu), &SamplingReplay::default());
+    let (out_cpu, trace_cpu) = model_cpu.forward_traced(FineRequest {
+        input: input_cpu,
+        candidates: candidates(&cpu),
+        replay: SamplingReplay::default(),
+    });
     let replay = SamplingReplay {
         pt_idx: Some(out_cpu.sampling.pt_idx.clone()),
         top_patches: Some(out_cpu.sampling.top_patches.clone()),
         seed: 0,
     };
-    let out_gpu = model_gpu.forward(input_gpu, &candidates(&gpu), &replay);
+    let (out_gpu, trace_gpu) = model_gpu.forward_traced(FineRequest {
+        input: input_gpu,
+        candidates: candidates(&gpu),
+        replay,
+    });
     assert_eq!(out_cpu.sampling.b_idx, out_gpu.sampling.b_idx);
     max_rel("fine pt_feat_fine", out_cpu.features.pt_feat_fine, out_gpu.features.pt_feat_fine);
-    max_rel("fine pixel tokens", out_cpu.pix_in, out_gpu.pix_in);
-    max_rel("fine point tokens", out_cpu.pts_in, out_gpu.pts_in);
+    max_rel("fine pixel tokens", trace_cpu.tokens.pix, trace_gpu.tokens.pix);
+    max_rel("fine point tokens", trace_cpu.tokens.pts, trace_gpu.tokens.pts);
     max_rel("fine log-OT", out_cpu.fine_log_assign, out_gpu.fine_log_assign);
 }

@@ -113,13 +113,25 @@ pub fn loose(key: &str) -> bool {
         || key.contains("point_fuse_convs.0.shortcut.0.weight")
 }
 
+/// The coarse inputs of the gradient fixture's batch, with the map its reference run used
+/// (`coarse/node2proxy`).
 pub fn batch_input(fx: &StateDict, device: &Device) -> CoarseInput {
     CoarseInput {
         img: fx.int::<4>("batch/img_u8", device).unwrap().float().div_scalar(255.0),
         pc: fx.float::<3>("batch/pc", device).unwrap(),
         node: fx.float::<3>("batch/node", device).unwrap(),
         pt2node: fx.int::<2>("batch/pt2node", device).unwrap(),
+        node2proxy: fx.int::<2>("coarse/node2proxy", device).unwrap(),
     }
+}
+
+/// The node → proxy map by the model crate's oracle (`ops::nearest_indices`: the nearest of
+/// the first `num_proxy` nodes), for inputs built in tests.
+///
+/// # Shapes
+/// - `node`: `[B, 3, M]`; output `[B, M]`
+pub fn node2proxy(node: &Tensor<3>, num_proxy: usize) -> Tensor<2, Int> {
+    cfi2p_model::ops::nearest_indices(node.clone(), node.clone().narrow(2, 0, num_proxy))
 }
 
 pub fn check_grads(
@@ -206,11 +218,13 @@ pub fn random_fine_input(
     let (h, w) = (config.coarse.image.image_h, config.coarse.image.image_w);
     let pc = Tensor::<3>::random([b, 3, n], Distribution::Default, device);
     let idx: Vec<i32> = (0..b * n).map(|k| ((k % n) % m) as i32).collect();
+    let node = pc.clone().narrow(2, 0, m);
     FineInput {
         coarse: CoarseInput {
             img: Tensor::<4>::random([b, 3, 4 * h, 4 * w], Distribution::Default, device),
-            pc: pc.clone(),
-            node: pc.narrow(2, 0, m),
+            pc,
+            node2proxy: node2proxy(&node, config.coarse.point.num_proxy.min(m)),
+            node,
             pt2node: Tensor::from_data(TensorData::new(idx, [b, n]), device),
         },
         point_xy_float: Tensor::<3>::random(

@@ -22,8 +22,9 @@ use cfi2p_model::fine::{
     Candidates, CountRule, ExtractionInput, FineI2PConfig, FineInput, SamplingReplay,
     extract_correspondences,
 };
+use cfi2p_model::point::PointInput;
 use cfi2p_model::weights::{load_state_dict, num_parameters};
-use cfi2p_model::{Backend, StateDict};
+use cfi2p_model::{Backend, StateDict, Tape};
 
 fn peak_rss_mib() -> f64 {
     std::fs::read_to_string("/proc/self/status")
@@ -31,6 +32,21 @@ fn peak_rss_mib() -> f64 {
         .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).map(|l| l.to_string()))
         .and_then(|l| l.split_whitespace().nth(1).and_then(|v| v.parse::<f64>().ok()))
         .map_or(f64::NAN, |kb| kb / 1024.0)
+}
+
+/// The data crate's node → proxy map of a `[1, 3, M]` node tensor, as the batcher computes it.
+fn node_to_proxy(node: &Tensor<3>, num_proxy: usize) -> Tensor<2, Int> {
+    let [b, _, m] = node.dims();
+    let v = node.clone().into_data().convert::<f32>().try_to_vec::<f32>().expect("nodes");
+    let map: Vec<i32> = (0..b)
+        .flat_map(|bb| {
+            let at = |c: usize, j: usize| v[(bb * 3 + c) * m + j];
+            let nodes: Vec<[f32; 3]> = (0..m).map(|j| [at(0, j), at(1, j), at(2, j)]).collect();
+            cfi2p_data::sampling::node_to_proxy(&nodes, num_proxy)
+        })
+        .map(|j| j as i32)
+        .collect();
+    Tensor::from_data(TensorData::new(map, [b, m]), &node.device())
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -62,11 +78,13 @@ fn main() {
                 StateDict::from_safetensors(dir.join("weights.safetensors")).expect("weights");
             load_state_dict(&mut model, &weights, true).expect("load");
             let s = StateDict::from_safetensors(dir.join("sample.safetensors")).expect("sample");
+            let node = s.float::<2>("node", &device).unwrap().unsqueeze_dim(0);
             let input = FineInput {
                 coarse: CoarseInput {
                     img: s.float::<3>("img", &device).unwrap().unsqueeze_dim(0),
                     pc: s.float::<2>("pc", &device).unwrap().unsqueeze_dim(0),
-                    node: s.float::<2>("node", &device).unwrap().unsqueeze_dim(0),
+                    node2proxy: node_to_proxy(&node, config.coarse.point.num_proxy),
+                    node,
                     pt2node: s.int::<1>("pt2node", &device).unwrap().unsqueeze_dim(0),
                 },
                 point_xy_float: s.float::<2>("point_xy_float", &device).unwrap().unsqueeze_dim(0),
@@ -77,11 +95,13 @@ fn main() {
             let n: usize = 40960;
             let pc = Tensor::<3>::random([1, 3, n], Distribution::Uniform(-40.0, 40.0), &device);
             let idx: Vec<i32> = (0..n).map(|k| (k % 1280) as i32).collect();
+            let node = pc.clone().narrow(2, 0, 1280);
             let input = FineInput {
                 coarse: CoarseInput {
                     img: Tensor::<4>::random([1, 3, 160, 512], Distribution::Default, &device),
-                    pc: pc.clone(),
-                    node: pc.narrow(2, 0, 1280),
+                    pc,
+                    node2proxy: node_to_proxy(&node, config.coarse.point.num_proxy),
+                    node,
                     pt2node: Tensor::from_data(TensorData::new(idx, [1, n]), &device),
                 },
                 point_xy_float: Tensor::<3>::random(
@@ -160,7 +180,12 @@ fn bench_eval(
     // breakdown of the fine stage (one run)
     let coarse_out = model.coarse_model.forward(input.coarse.clone());
     let t = Instant::now();
-    let feats = model.features(&coarse_out, input.coarse.pt2node.clone());
+    let (feats, _) = model.features(
+        &coarse_out,
+        input.coarse.pt2node.clone(),
+        input.coarse.node2proxy.clone(),
+        Tape::Off,
+    );
     let _ = feats.pt_feat_fine.clone().into_data();
     let t_feat = t.elapsed().as_secs_f64();
     let [b1, ni1, np1] = coarse_out.log_assign.dims();
@@ -170,23 +195,21 @@ fn bench_eval(
     let sampling = model.sample(
         scores,
         &Candidates::Predicted,
-        input.coarse.pt2node.clone(),
-        coarse_out.node2proxy.clone(),
-        input.coarse.pc.clone(),
-        input.point_xy_float.clone(),
+        input,
         &SamplingReplay::default(),
         coarse_out.img_feat.dims()[3],
     );
-    let (pix, pts) = model.gather_tokens(&feats, &sampling);
-    let _ = pts.clone().into_data();
+    let tokens = model.gather_tokens(&feats, &sampling);
+    let _ = tokens.pts.clone().into_data();
     let t_sample = t.elapsed().as_secs_f64();
     let t = Instant::now();
-    let (_, _, masked, _) = model.match_candidates(
-        pix.clone(),
-        pts.clone(),
+    let (matched, _) = model.match_candidates(
+        tokens,
         sampling.pixel_mask.clone(),
         sampling.pt_mask.clone(),
+        Tape::Off,
     );
+    let masked = matched.fine_scores_masked;
     let _ = masked.clone().into_data();
     let t_match = t.elapsed().as_secs_f64();
     let t = Instant::now();
@@ -233,11 +256,12 @@ fn train_breakdown(config: &FineI2PConfig, input: &FineInput, device: &Device, b
     time("point side", &|| {
         coarse
             .pt_transformer
-            .forward(
-                rep(x.pc.clone()),
-                rep(x.node.clone()),
-                Tensor::cat(vec![x.pt2node.clone(); b], 0).autodiff(),
-            )
+            .forward(PointInput {
+                pc: rep(x.pc.clone()),
+                node: rep(x.node.clone()),
+                pt2node: Tensor::cat(vec![x.pt2node.clone(); b], 0).autodiff(),
+                node2proxy: Tensor::cat(vec![x.node2proxy.clone(); b], 0).autodiff(),
+            })
             .proxy
     });
     let full = coarse.forward(CoarseInput {
@@ -245,6 +269,7 @@ fn train_breakdown(config: &FineI2PConfig, input: &FineInput, device: &Device, b
         pc: rep(x.pc.clone()),
         node: rep(x.node.clone()),
         pt2node: Tensor::cat(vec![x.pt2node.clone(); b], 0).autodiff(),
+        node2proxy: Tensor::cat(vec![x.node2proxy.clone(); b], 0).autodiff(),
     });
     let img_proxy = full.img_proxy.detach().require_grad();
     let pt_proxy = full.pt_proxy.detach().require_grad();
@@ -288,6 +313,7 @@ fn bench_train(
             pc: rep(x.pc.clone()).autodiff(),
             node: rep(x.node.clone()).autodiff(),
             pt2node: Tensor::cat(vec![x.pt2node.clone(); b], 0).autodiff(),
+            node2proxy: Tensor::cat(vec![x.node2proxy.clone(); b], 0).autodiff(),
         };
         for step in 0..2 {
             let t = Instant::now();

@@ -25,8 +25,6 @@ pub struct TrainBatch {
     pub gt_scores_c: Tensor<3>,
     /// In-picture point counts per (patch, set), `[B, N_I, N_q]`.
     pub num_map: Tensor<3>,
-    /// Nearest proxy of every node, as the model computes it, `[B][M]`.
-    pub node2proxy: Vec<Vec<i64>>,
     /// Per-sample targets (sizes, candidate sets).
     pub targets: Vec<CoarseTargets>,
     /// The samples (ids, poses, intrinsics, depths for evaluation and the depth check).
@@ -62,26 +60,6 @@ pub struct Cfi2pBatcher {
     pub coarse: CoarseTargetConfig,
 }
 
-/// Index of the nearest of the first `num_proxy` nodes for every node, in f32 with the
-/// model's formula (`sqrt(Σ d²)`, first minimum on ties; `ops::knn::nearest_indices`).
-pub fn node_to_proxy(nodes: &[[f32; 3]], num_proxy: usize) -> Vec<i64> {
-    let proxies = &nodes[..num_proxy.min(nodes.len())];
-    nodes
-        .iter()
-        .map(|n| {
-            let mut best = (f32::INFINITY, 0usize);
-            for (j, p) in proxies.iter().enumerate() {
-                let (dx, dy, dz) = (n[0] - p[0], n[1] - p[1], n[2] - p[2]);
-                let d = (dx * dx + dy * dy + dz * dz).sqrt();
-                if d < best.0 {
-                    best = (d, j);
-                }
-            }
-            best.1 as i64
-        })
-        .collect()
-}
-
 /// Projects the proxies with the ground-truth pose (for the GeoLoc baseline's set centres):
 /// rounded (half to even) 1/4-scale pixel and whether it lies in the picture in front.
 fn proxy_centres(
@@ -107,11 +85,15 @@ fn proxy_centres(
 }
 
 impl Cfi2pBatcher {
-    /// W^c of one sample (and the node → proxy map it used).
-    pub fn targets(&self, sample: &Sample) -> Result<(CoarseTargets, Vec<i64>), TrainError> {
-        let node2proxy = node_to_proxy(&sample.pcd_nodes, self.num_proxy);
+    /// W^c of one sample, whose sets are `node2proxy[pt2node]` (`node2proxy`: `[M]`, the
+    /// collated batch's row of the sample).
+    pub fn targets(
+        &self,
+        sample: &Sample,
+        node2proxy: &[i64],
+    ) -> Result<CoarseTargets, TrainError> {
         let pt2node: Vec<i64> = sample.pcd_node_indices.iter().map(|&i| i as i64).collect();
-        let assignment = PointAssignment::from_nodes(&pt2node, &node2proxy, self.num_proxy)
+        let assignment = PointAssignment::from_nodes(&pt2node, node2proxy, self.num_proxy)
             .map_err(|source| TrainError::SampleSupervision {
                 sample: format!("{:?}", sample.id),
                 source,
@@ -120,10 +102,9 @@ impl Cfi2pBatcher {
         let input = TargetInput::new(&assignment, &sample.pcd_pixels, &sample.pcd_masks)
             .with_point_xy_float(&sample.pcd_pixels_float)
             .with_set_centers(SetCenters { xy: &centres, in_picture_masks: &centre_masks });
-        let targets = coarse_targets(&self.grid, &input, &self.coarse).map_err(|source| {
+        coarse_targets(&self.grid, &input, &self.coarse).map_err(|source| {
             TrainError::SampleSupervision { sample: format!("{:?}", sample.id), source }
-        })?;
-        Ok((targets, node2proxy))
+        })
     }
 
     /// Collates `samples` into tensors on `device` and computes their targets.
@@ -132,18 +113,13 @@ impl Cfi2pBatcher {
         samples: Vec<Sample>,
         device: &Device,
     ) -> Result<TrainBatch, TrainError> {
-        let collated = SampleBatch::collate(&samples)?;
-        if let Some(s) = samples.iter().find(|s| s.num_nodes() < self.num_proxy) {
-            return Err(TrainError::Batch(format!(
-                "sample {:?} has {} nodes, fewer than the model's {} proxies",
-                s.id,
-                s.num_nodes(),
-                self.num_proxy
-            )));
-        }
-        let per_sample: Vec<(CoarseTargets, Vec<i64>)> =
-            samples.par_iter().map(|s| self.targets(s)).collect::<Result<_, _>>()?;
-        let (targets, node2proxy): (Vec<_>, Vec<_>) = per_sample.into_iter().unzip();
+        let collated = SampleBatch::collate(&samples, self.num_proxy)?;
+        let m = collated.num_nodes;
+        let targets: Vec<CoarseTargets> = samples
+            .par_iter()
+            .zip(collated.node2proxy.par_chunks(m))
+            .map(|(s, node2proxy)| self.targets(s, node2proxy))
+            .collect::<Result<_, _>>()?;
         let SampleBatch {
             batch_size: b,
             num_points: n,
@@ -155,19 +131,25 @@ impl Cfi2pBatcher {
         let f3 = |v: Vec<f32>, shape: [usize; 3]| {
             Tensor::<3>::from_data(TensorData::new(v, shape), device)
         };
-        let pt2node: Vec<i32> = collated.pt2node.iter().map(|&i| i as i32).collect();
+        let ints = |v: &[i64]| -> Vec<i32> { v.iter().map(|&i| i as i32).collect() };
+        let pt2node = ints(&collated.pt2node);
+        let node2proxy = ints(&collated.node2proxy);
         let input = FineInput {
             coarse: CoarseInput {
                 img: Tensor::<4>::from_data(TensorData::new(collated.img, [b, 3, h, w]), device),
                 pc: f3(collated.pc, [b, 3, n]),
                 node: f3(collated.node, [b, 3, m]),
                 pt2node: Tensor::<2, Int>::from_data(TensorData::new(pt2node, [b, n]), device),
+                node2proxy: Tensor::<2, Int>::from_data(
+                    TensorData::new(node2proxy, [b, m]),
+                    device,
+                ),
             },
             point_xy_float: f3(collated.point_xy_float, [b, 2, n]),
         };
         let gt_scores_c = stack_gt_scores_c(&targets, device)?;
         let num_map = stack_num_maps(&targets, device)?;
-        Ok(TrainBatch { input, gt_scores_c, num_map, node2proxy, targets, samples })
+        Ok(TrainBatch { input, gt_scores_c, num_map, targets, samples })
     }
 }
 
@@ -226,14 +208,16 @@ mod tests {
             }
         }
         assert!(batch.targets.iter().all(|t| t.candidate_set_masks().iter().any(|&c| c)));
-        // the CPU node → proxy map is the model's
-        device.seed(1);
-        let model = cfg.coarse.init(&device);
-        let out = model.forward(batch.input.coarse.clone());
-        let ours: Vec<i64> = batch.node2proxy.concat();
-        let theirs: Vec<i64> =
-            out.node2proxy.into_data().convert::<i64>().try_to_vec::<i64>().unwrap();
-        assert_eq!(ours, theirs);
+        // the data crate's node → proxy map, carried to the model, is the model's oracle's
+        let coarse = &batch.input.coarse;
+        let ours: Vec<i64> =
+            coarse.node2proxy.clone().into_data().convert::<i64>().try_to_vec::<i64>().unwrap();
+        let oracle: Vec<i64> = cfi2p_testkit::model::node2proxy(&coarse.node, np)
+            .into_data()
+            .convert::<i64>()
+            .try_to_vec::<i64>()
+            .unwrap();
+        assert_eq!(ours, oracle);
         // a sample of another size cannot join the batch
         let mut odd = samples[1].clone();
         odd.pcd_points.pop();

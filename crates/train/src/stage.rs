@@ -31,20 +31,14 @@ impl StageKind {
     }
 }
 
-/// The coarse loss L_c of a batch. The model's node → proxy map is checked against the one
-/// the targets were built with (both are the nearest of the first `N_q` nodes).
+/// The coarse loss L_c of a batch (Eq. 15). The targets and the model group the points with
+/// the same node → proxy map, the one the batch carries.
 pub fn coarse_loss(
     model: &CoarseI2P,
     batch: &TrainBatch,
     supervision: &SupervisionConfig,
 ) -> Result<Tensor<1>> {
     let out = model.forward(batch.input.coarse.clone());
-    let n2p = host_i64(out.node2proxy);
-    if n2p != batch.node2proxy.concat() {
-        return Err(TrainError::Batch(
-            "the model's node → proxy map differs from the targets' (ties between proxies?)".into(),
-        ));
-    }
     coarse_matching_loss(
         out.log_assign,
         batch.gt_scores_c.clone(),

@@ -1,4 +1,5 @@
-//! Camera pose from 2D–3D correspondences: the last step of CFI2P.
+//! Camera pose from 2D–3D correspondences: the last step of CFI2P, the paper's Eq. 1 (minimise
+//! the reprojection error through the planar projection of Eq. 2).
 //!
 //! - [`epnp`]: EPnP (Lepetit, Moreno-Noguer & Fua, IJCV 2009), the non-minimal O(n) solver.
 //! - [`p3p`]: Lambda Twist P3P (Persson & Nordberg, ECCV 2018), the minimal solver.

@@ -1,4 +1,5 @@
-//! Test-time correspondence extraction (spec §5 steps 1–6, reference `Test.py`).
+//! Test-time correspondence extraction (spec §5 steps 1–6, reference `Test.py`): the paper's
+//! confidence sorting (Eq. 13) and expected point count (Eq. 14), with the code's variants.
 
 use burn::prelude::*;
 use serde::{Deserialize, Serialize};
@@ -111,7 +112,8 @@ pub fn extract_correspondences(input: ExtractionInput, rule: CountRule) -> Extra
         scores: Vec::new(),
     };
     for c in 0..l {
-        // 1–2. expected count from the top-k coarse scores
+        // 1–2. expected count from the top-k coarse scores (Eq. 14: N^j = |G_j| · S_ij; as
+        // coded, the valid samples times the sum of the top-k scores)
         let col = &cs[c * ni..(c + 1) * ni];
         let top = super::sampling::topk_desc(col, k);
         let top_vals: Vec<f32> = top.iter().map(|&(_, v)| v).collect();
@@ -140,7 +142,8 @@ pub fn extract_correspondences(input: ExtractionInput, rule: CountRule) -> Extra
             out.e_xy[(c * 2) * n + j] = ex;
             out.e_xy[(c * 2 + 1) * n + j] = ey;
         }
-        // 5. confidence sorting on the dustbin row
+        // 5. confidence sorting (Eq. 13 sorts the column sums Σ_i' S̈_i'j'; as coded, the
+        // dustbin row o_j, ≈ 1 − that sum once Sinkhorn converged, ascending)
         let o: Vec<f32> = (0..n).map(|j| at(c, m, j)).collect();
         out.dustbin.extend(&o);
         let mut sorted = o.clone();

@@ -5,10 +5,13 @@ use cfi2p_kernels::log_optimal_transport;
 use serde::{Deserialize, Serialize};
 
 use super::extraction::{CountRule, Extraction, ExtractionInput, extract_correspondences};
-use super::sampling::{PointSets, SplitMix64, patch_pixels, topk_desc};
+use super::sampling::{
+    PointSets, SplitMix64, choose_candidates, choose_patches, patch_pixels, resample_points,
+};
 use crate::coarse::{CoarseI2P, CoarseI2PConfig, CoarseInput, CoarseOutput};
 use crate::image::{ResidualBlock2d, ResidualBlock2dConfig};
 use crate::point::{ConvBnReluRes1d, ConvBnReluRes1dConfig};
+use crate::trace::{Tape, Traced};
 use crate::transformer::{
     Block, BlockConfig, LinearAttention, LinearAttentionConfig, sinusoid_encoding_2d,
 };
@@ -163,9 +166,18 @@ pub struct FineInput {
     pub point_xy_float: Tensor<3>,
 }
 
-/// The fine features (spec §2.6 a–e).
+/// The fine features F_I'' and F_P'' (spec §2.6 a–e).
 #[derive(Debug, Clone)]
 pub struct FineFeatures {
+    /// F_I'', `[B, D, H, W]`.
+    pub img_feat_fine: Tensor<4>,
+    /// F_P'', `[B, D, N]`.
+    pub pt_feat_fine: Tensor<3>,
+}
+
+/// Intermediates of [`FineI2P::features`] (fixture names in `fine.safetensors`).
+#[derive(Debug, Clone)]
+pub struct FeatureTrace {
     /// After `node_fuse_convs[0]`, `[B, D, M]`.
     pub node_fused_conv0: Tensor<3>,
     /// Fused nodes (LA input), `[B, D, M]`.
@@ -176,10 +188,6 @@ pub struct FineFeatures {
     pub la_node_states: Vec<Tensor<3>>,
     /// Pixel tokens after each pixel-updating LA layer, `[B, H·W, D]` each.
     pub la_pixel_states: Vec<Tensor<3>>,
-    /// F_I'', `[B, D, H, W]`.
-    pub img_feat_fine: Tensor<4>,
-    /// F_P'', `[B, D, N]`.
-    pub pt_feat_fine: Tensor<3>,
 }
 
 /// The sampled candidates (host values and their tensors).
@@ -193,7 +201,7 @@ pub struct FineSampling {
     pub set_sizes: Vec<Vec<usize>>,
     /// Sampled point indices `[L·n]`.
     pub pt_idx: Vec<i64>,
-    /// Point mask `[L, n]`.
+    /// Point mask M^P `[L, n]`.
     pub pt_mask: Tensor<2, Bool>,
     /// Patches used `[L·k]` (random fills included).
     pub top_patches: Vec<i64>,
@@ -201,7 +209,7 @@ pub struct FineSampling {
     pub patch_valid: Vec<bool>,
     /// Pixel coordinates `(x, y)`, `[L, 2, k·p²]`.
     pub pixel_xy: Tensor<3, Int>,
-    /// Pixel mask `[L, k·p²]`.
+    /// Pixel mask M^I `[L, k·p²]`.
     pub pixel_mask: Tensor<2, Bool>,
     /// Point projections `[L, 2, n]`.
     pub point_xy: Tensor<3>,
@@ -211,30 +219,71 @@ pub struct FineSampling {
     pub coarse_scores: Tensor<2>,
 }
 
-/// Everything the fine forward produces.
+/// The candidates' tokens entering the masked blocks.
+#[derive(Debug, Clone)]
+pub struct CandidateTokens {
+    /// Pixel tokens F^s_I, `[L, k·p², D]`.
+    pub pix: Tensor<3>,
+    /// Point tokens F^s_q, `[L, n, D]`.
+    pub pts: Tensor<3>,
+}
+
+/// What [`FineI2P::match_candidates`] returns.
+#[derive(Debug, Clone)]
+pub struct FineMatch {
+    /// The masked score matrix D̂ of Eq. 12 (the OT input), `[L, k·p², n]`.
+    pub fine_scores_masked: Tensor<3>,
+    /// Fine log-OT output (log Ŝ), `[L, k·p² + 1, n + 1]`.
+    pub fine_log_assign: Tensor<3>,
+}
+
+/// Intermediates of [`FineI2P::match_candidates`].
+#[derive(Debug, Clone)]
+pub struct MatchTrace {
+    /// Per round: pixels after p2i, pixels after sa `[L, k·p², D]`.
+    pub pix_states: Vec<[Tensor<3>; 2]>,
+    /// Per round: points after i2p, points after sa `[L, n, D]`.
+    pub pts_states: Vec<[Tensor<3>; 2]>,
+}
+
+/// What the fine forward produces.
 #[derive(Debug, Clone)]
 pub struct FineOutput {
     /// The coarse outputs.
     pub coarse: CoarseOutput,
-    /// Coarse scores without dustbins, `exp(Z)[:, :I, :P]`, thresholded in evaluation (the
+    /// Coarse scores S without dustbins, `exp(Z)[:, :I, :P]`, thresholded in evaluation (the
     /// caller's tensors are not modified), `[B, I, P]`.
     pub coarse_scores: Tensor<3>,
     /// Fine features.
     pub features: FineFeatures,
     /// Candidates and samples.
     pub sampling: FineSampling,
-    /// Pixel tokens entering the masked blocks `[L, k·p², D]`.
-    pub pix_in: Tensor<3>,
-    /// Point tokens entering the masked blocks `[L, n, D]`.
-    pub pts_in: Tensor<3>,
-    /// Per round: pixels after p2i, pixels after sa `[L, k·p², D]`.
-    pub pix_states: Vec<[Tensor<3>; 2]>,
-    /// Per round: points after i2p, points after sa `[L, n, D]`.
-    pub pts_states: Vec<[Tensor<3>; 2]>,
-    /// Masked OT input `[L, k·p², n]`.
-    pub fine_scores_masked: Tensor<3>,
     /// Fine log-OT output `[L, k·p² + 1, n + 1]`.
     pub fine_log_assign: Tensor<3>,
+}
+
+/// Every intermediate of a traced fine forward (`fine.safetensors`).
+#[derive(Debug, Clone)]
+pub struct FineTrace {
+    /// The features' intermediates.
+    pub features: FeatureTrace,
+    /// The tokens entering the masked blocks.
+    pub tokens: CandidateTokens,
+    /// The masked blocks' states.
+    pub matching: MatchTrace,
+    /// The masked OT input D̂ `[L, k·p², n]`.
+    pub fine_scores_masked: Tensor<3>,
+}
+
+/// The arguments of a fine forward, as one value (the [`Traced`] input).
+#[derive(Debug, Clone)]
+pub struct FineRequest {
+    /// The batch.
+    pub input: FineInput,
+    /// Where the candidates come from.
+    pub candidates: Candidates,
+    /// Draws to replay, and the seed of the random patch fills.
+    pub replay: SamplingReplay,
 }
 
 impl FineI2PConfig {
@@ -331,9 +380,31 @@ fn host_ints(t: Tensor<2, Int>) -> Vec<i64> {
     t.into_data().convert::<i64>().try_to_vec::<i64>().expect("int tensor")
 }
 
+fn host_floats(t: Tensor<3>) -> Vec<f32> {
+    t.into_data().convert::<f32>().try_to_vec::<f32>().expect("float tensor")
+}
+
+/// The paper's Fig. 3, right half: coarse proxies → fused fine features → candidate sets and
+/// their patches → masked point–pixel interaction → fine OT. The test-time selection of
+/// Eq. 13–14 is [`extract_correspondences`].
 impl FineI2P {
-    /// The coarse forward as the fine stage runs it: without gradients, in evaluation mode
-    /// unless `coarse_train_mode` (quirk 15) is set and the device is an autodiff one.
+    /// The whole fine forward.
+    ///
+    /// # Shapes
+    /// - `input`: see [`FineInput`] (`B` samples, `N` points, `M` nodes)
+    /// - output: see [`FineOutput`] (`L` candidates, `m = k·p²` pixels, `n` points each)
+    pub fn forward(
+        &self,
+        input: FineInput,
+        candidates: &Candidates,
+        replay: &SamplingReplay,
+    ) -> FineOutput {
+        let request = FineRequest { input, candidates: candidates.clone(), replay: replay.clone() };
+        self.run(request, Tape::Off).0
+    }
+
+    /// Stage 1: the coarse forward as the fine stage runs it: without gradients, in evaluation
+    /// mode unless `coarse_train_mode` (quirk 15) is set and the device is an autodiff one.
     pub fn run_coarse(&self, input: CoarseInput) -> CoarseOutput {
         let device = input.img.device();
         if self.coarse_train_mode && device.is_autodiff() {
@@ -346,28 +417,55 @@ impl FineI2P {
                 pc: input.pc.inner(),
                 node: input.node.inner(),
                 pt2node: input.pt2node.inner(),
+                node2proxy: input.node2proxy.inner(),
             });
             lift_coarse(out, &device)
         }
     }
 
-    /// Fine features from the coarse outputs (spec §2.6 a–e).
+    /// Stage 2: coarse scores S without the slack row and column, thresholded at
+    /// `coarse_matching_thres` for predicted candidates.
     ///
     /// # Shapes
-    /// - `pt2node`: `[B, N]`; see [`FineFeatures`] for the rest.
-    pub fn features(&self, coarse: &CoarseOutput, pt2node: Tensor<2, Int>) -> FineFeatures {
+    /// - `log_assign`: `[B, I + 1, P + 1]`; output `[B, I, P]`
+    pub fn coarse_scores(&self, log_assign: &Tensor<3>, candidates: &Candidates) -> Tensor<3> {
+        let [b, ni1, np1] = log_assign.dims();
+        let scores = log_assign.clone().detach().slice([0..b, 0..ni1 - 1, 0..np1 - 1]).exp();
+        match candidates {
+            Candidates::Predicted => {
+                let low = scores.clone().lower_elem(self.coarse_matching_thres);
+                scores.mask_fill(low, 0.0)
+            }
+            Candidates::GroundTruth { .. } => scores,
+        }
+    }
+
+    /// Stage 3: fine features F_I'' and F_P'' from the coarse outputs (spec §2.6 a–e; the
+    /// paper's "concatenate the upsampled proxies and fine-level features").
+    ///
+    /// # Shapes
+    /// - `pt2node`: `[B, N]`, `node2proxy`: `[B, M]`; see [`FineFeatures`] for the outputs
+    pub fn features(
+        &self,
+        coarse: &CoarseOutput,
+        pt2node: Tensor<2, Int>,
+        node2proxy: Tensor<2, Int>,
+        tape: Tape,
+    ) -> (FineFeatures, Option<FeatureTrace>) {
         let [b, d, h, w] = coarse.img_feat.dims();
         let p = self.patch_size;
         // (a) node fusion with each node's proxy
         let pt_proxy = coarse.pt_proxy.clone().swap_dims(1, 2); // [B, D, P]
-        let node_proxy = gather_columns(pt_proxy, coarse.node2proxy.clone()); // [B, D, M]
+        let node_proxy = gather_columns(pt_proxy, node2proxy); // [B, D, M]
         let mut node = Tensor::cat(vec![coarse.node_feat.clone(), node_proxy], 1); // [B, 2D, M]
         let mut node_fused_conv0 = None;
         for layer in &self.node_fuse_convs {
             node = layer.forward(node);
-            node_fused_conv0.get_or_insert_with(|| node.clone());
+            if tape.is_on() && node_fused_conv0.is_none() {
+                node_fused_conv0 = Some(node.clone());
+            }
         }
-        let node_fused = node.clone();
+        let node_fused = tape.keep(|| node.clone());
         // (b) image fusion with the nearest-upsampled pixel proxies
         let (hp, wp) = (h / p, w / p);
         let img_proxy = coarse.img_proxy.clone().swap_dims(1, 2).reshape([b, d, hp, 1, wp, 1]);
@@ -376,20 +474,20 @@ impl FineI2P {
         for layer in &self.img_fuse_convs {
             img = layer.forward(img);
         }
-        let img_fused = img.clone();
+        let img_fused = tape.keep(|| img.clone());
         // (c) global linear attention, nodes ↔ pixels
         let mut pix = img.reshape([b, d, h * w]).swap_dims(1, 2); // [B, HW, D]
         let mut nod = node.swap_dims(1, 2); // [B, M, D]
         let (mut la_node_states, mut la_pixel_states) = (Vec::new(), Vec::new());
         for i in 0..self.pixel_to_node_la.len() {
             nod = self.pixel_to_node_la[i].forward(nod, pix.clone());
-            la_node_states.push(nod.clone());
+            tape.push(&mut la_node_states, &nod);
             pix = self.node_to_pixel_la[i].forward(pix, nod.clone());
-            la_pixel_states.push(pix.clone());
+            tape.push(&mut la_pixel_states, &pix);
             nod = self.node_self_la[i].forward(nod.clone(), nod);
-            la_node_states.push(nod.clone());
+            tape.push(&mut la_node_states, &nod);
             pix = self.pixel_self_la[i].forward(pix.clone(), pix);
-            la_pixel_states.push(pix.clone());
+            tape.push(&mut la_pixel_states, &pix);
         }
         // (d) pixel head with the 2-D encoding
         let mut img = pix.swap_dims(1, 2).reshape([b, d, h, w])
@@ -403,78 +501,62 @@ impl FineI2P {
         for layer in &self.point_fuse_convs {
             pt = layer.forward(pt);
         }
-        FineFeatures {
+        let trace = tape.keep(|| FeatureTrace {
             node_fused_conv0: node_fused_conv0.expect("at least one node fusion block"),
-            node_fused,
-            img_fused,
+            node_fused: node_fused.expect("kept with the tape on"),
+            img_fused: img_fused.expect("kept with the tape on"),
             la_node_states,
             la_pixel_states,
-            img_feat_fine: img,
-            pt_feat_fine: pt,
-        }
+        });
+        (FineFeatures { img_feat_fine: img, pt_feat_fine: pt }, trace)
     }
 
-    /// Candidate selection, point resampling and top-k patches (spec §2.6 f–h), replaying
-    /// recorded draws when given.
+    /// Stage 4: candidate sets (Σ_i S_ij > 0), `n` resampled points each with the mask M^P,
+    /// and the top-k patches with the mask M^I (spec §2.6 f–h), replaying recorded draws when
+    /// given.
     ///
     /// # Shapes
     /// - `coarse_scores`: `[B, I, P]` (already thresholded for [`Candidates::Predicted`])
-    /// - `pt2node`: `[B, N]`, `node2proxy`: `[B, M]`
-    /// - `pc`: `[B, 3, N]`, `point_xy_float`: `[B, 2, N]`
+    /// - `input`: the batch ([`FineInput`]); `grid_w`: the feature map's width `W`
+    /// - output: see [`FineSampling`]
     pub fn sample(
         &self,
         coarse_scores: Tensor<3>,
         candidates: &Candidates,
-        pt2node: Tensor<2, Int>,
-        node2proxy: Tensor<2, Int>,
-        pc: Tensor<3>,
-        point_xy_float: Tensor<3>,
+        input: &FineInput,
         replay: &SamplingReplay,
         grid_w: usize,
     ) -> FineSampling {
-        let device = coarse_scores.device();
         let [b, ni, np] = coarse_scores.dims();
-        let (n, k, p) = (self.pt_sample_num, self.topk_proxy, self.patch_size);
-        let (select_src, rank_src) = match candidates {
-            Candidates::Predicted => (coarse_scores.clone(), coarse_scores.clone()),
-            Candidates::GroundTruth { scores_gt, num_map } => (scores_gt.clone(), num_map.clone()),
-        };
-        let select = select_src.into_data().convert::<f32>().try_to_vec::<f32>().expect("scores");
-        let rank = rank_src.into_data().convert::<f32>().try_to_vec::<f32>().expect("ranking");
-        let pt2node_h = host_ints(pt2node.clone());
-        let n2p_h = host_ints(node2proxy.clone());
-        let [_, num_pts] = pt2node.dims();
-        let [_, num_nodes] = node2proxy.dims();
-
-        // (f) candidates in torch.where order (batch-major, then set)
-        let (mut b_idx, mut n_idx) = (Vec::new(), Vec::new());
-        for bb in 0..b {
-            for j in 0..np {
-                let col: f32 = (0..ni).map(|i| select[(bb * ni + i) * np + j]).sum();
-                if col > 0.0 {
-                    b_idx.push(bb);
-                    n_idx.push(j);
-                }
+        let (n, k) = (self.pt_sample_num, self.topk_proxy);
+        let (select, rank) = match candidates {
+            Candidates::Predicted => {
+                let host = host_floats(coarse_scores.clone());
+                (host.clone(), host)
             }
-        }
-        let l = b_idx.len();
-        // (g) resampling
+            Candidates::GroundTruth { scores_gt, num_map } => {
+                (host_floats(scores_gt.clone()), host_floats(num_map.clone()))
+            }
+        };
+        let pt2node = host_ints(input.coarse.pt2node.clone());
+        let node2proxy = host_ints(input.coarse.node2proxy.clone());
+        let num_pts = pt2node.len() / b;
+        let num_nodes = node2proxy.len() / b;
         let sets: Vec<PointSets> = (0..b)
             .map(|bb| {
                 PointSets::new(
-                    &pt2node_h[bb * num_pts..(bb + 1) * num_pts],
-                    &n2p_h[bb * num_nodes..(bb + 1) * num_nodes],
+                    &pt2node[bb * num_pts..(bb + 1) * num_pts],
+                    &node2proxy[bb * num_nodes..(bb + 1) * num_nodes],
                     np,
                 )
             })
             .collect();
-        let mut pt_idx = Vec::with_capacity(l * n);
-        let mut pt_mask = Vec::with_capacity(l * n);
-        for c in 0..l {
-            let (idx, mask) = sets[b_idx[c]].sample(n_idx[c], n);
-            pt_idx.extend(idx);
-            pt_mask.extend(mask);
-        }
+
+        // (f) choose the candidates
+        let (b_idx, n_idx) = choose_candidates(&select, [b, ni, np]);
+        let l = b_idx.len();
+        // (g) resample n points per candidate
+        let (mut pt_idx, pt_mask) = resample_points(&sets, &b_idx, &n_idx, n);
         if let Some(given) = &replay.pt_idx {
             assert_eq!(
                 given.len(),
@@ -485,23 +567,34 @@ impl FineI2P {
             );
             pt_idx = given.clone();
         }
-        // (h) top-k patches
+        // (h) choose k patches per candidate
         let mut rng = SplitMix64(replay.seed);
-        let mut top_patches = Vec::with_capacity(l * k);
-        let mut patch_valid = Vec::with_capacity(l * k);
-        for c in 0..l {
-            let col: Vec<f32> =
-                (0..ni).map(|i| rank[(b_idx[c] * ni + i) * np + n_idx[c]]).collect();
-            for (t, v) in topk_desc(&col, k) {
-                let valid = v > 0.0;
-                patch_valid.push(valid);
-                top_patches.push(if valid { t as i64 } else { rng.below(ni) as i64 });
-            }
-        }
+        let (mut top_patches, patch_valid) =
+            choose_patches(&rank, [ni, np], &b_idx, &n_idx, k, &mut rng);
         if let Some(given) = &replay.top_patches {
             assert_eq!(given.len(), l * k, "replayed patches: {} != L·k = {}", given.len(), l * k);
             top_patches = given.clone();
         }
+        // gather the pixels, points and score columns of the choice
+        let picked = Picked { b_idx, n_idx, pt_idx, pt_mask, top_patches, patch_valid };
+        self.gather_samples(picked, coarse_scores, input, sets, grid_w)
+    }
+
+    /// The tensors of a sampling choice: pixel coordinates and masks of the patches, the
+    /// sampled points' projections and coordinates, and each candidate's coarse score column.
+    fn gather_samples(
+        &self,
+        picked: Picked,
+        coarse_scores: Tensor<3>,
+        input: &FineInput,
+        sets: Vec<PointSets>,
+        grid_w: usize,
+    ) -> FineSampling {
+        let device = coarse_scores.device();
+        let [b, ni, np] = coarse_scores.dims();
+        let Picked { b_idx, n_idx, pt_idx, pt_mask, top_patches, patch_valid } = picked;
+        let (l, n, k, p) = (b_idx.len(), self.pt_sample_num, self.topk_proxy, self.patch_size);
+        let [_, num_pts] = input.coarse.pt2node.dims();
         let pp = p * p;
         let mut xs = Vec::with_capacity(l * k * pp);
         let mut ys = Vec::with_capacity(l * k * pp);
@@ -545,20 +638,21 @@ impl FineI2P {
         FineSampling {
             b_idx,
             n_idx,
-            set_sizes: sets.iter().map(|s| s.counts.clone()).collect(),
+            set_sizes: sets.into_iter().map(|s| s.counts).collect(),
             pt_idx,
             pt_mask: bool2(pt_mask, [l, n]),
             top_patches,
             patch_valid,
             pixel_xy,
             pixel_mask: bool2(pix_mask, [l, m]),
-            point_xy: gather_pts(point_xy_float),
-            point_3d: gather_pts(pc),
+            point_xy: gather_pts(input.point_xy_float.clone()),
+            point_3d: gather_pts(input.coarse.pc.clone()),
             coarse_scores: coarse_cols,
         }
     }
 
-    /// Gathers the candidates' pixel and point tokens.
+    /// Stage 5: gathers the candidates' pixel tokens F^s_I (from F_I'') and point tokens F^s_q
+    /// (from F_P'').
     ///
     /// # Shapes
     /// - output: pixels `[L, k·p², D]`, points `[L, n, D]`
@@ -566,7 +660,7 @@ impl FineI2P {
         &self,
         features: &FineFeatures,
         sampling: &FineSampling,
-    ) -> (Tensor<3>, Tensor<3>) {
+    ) -> CandidateTokens {
         let [b, d, h, w] = features.img_feat_fine.dims();
         let [_, _, num_pts] = features.pt_feat_fine.dims();
         let device = features.pt_feat_fine.device();
@@ -601,23 +695,24 @@ impl FineI2P {
             .reshape([b * h * w, d])
             .select(0, pix_rows)
             .reshape([l, m, d]);
-        (pix, pts)
+        CandidateTokens { pix, pts }
     }
 
-    /// Masked interaction, scores and fine OT (spec §2.6 i–j).
+    /// Stage 6: masked interaction (Eq. 10–11, rounds of cross, cross, self, self), the masked
+    /// score matrix D̂ (Eq. 12) and the fine OT (spec §2.6 i–j).
     ///
     /// # Shapes
-    /// - `pix`: `[L, m, D]`, `pixel_mask`: `[L, m]`
-    /// - `pts`: `[L, n, D]`, `pt_mask`: `[L, n]`
-    /// - output: states, masked scores `[L, m, n]`, log-OT `[L, m + 1, n + 1]`
-    #[allow(clippy::type_complexity)]
+    /// - `tokens`: pixels `[L, m, D]`, points `[L, n, D]`
+    /// - `pixel_mask`: `[L, m]`, `pt_mask`: `[L, n]`
+    /// - output: see [`FineMatch`]
     pub fn match_candidates(
         &self,
-        mut pix: Tensor<3>,
-        mut pts: Tensor<3>,
+        tokens: CandidateTokens,
         pixel_mask: Tensor<2, Bool>,
         pt_mask: Tensor<2, Bool>,
-    ) -> (Vec<[Tensor<3>; 2]>, Vec<[Tensor<3>; 2]>, Tensor<3>, Tensor<3>) {
+        tape: Tape,
+    ) -> (FineMatch, Option<MatchTrace>) {
+        let CandidateTokens { mut pix, mut pts } = tokens;
         let (mut pix_states, mut pts_states) = (Vec::new(), Vec::new());
         for r in 0..self.p2i_ca_layers.len() {
             pix = self.p2i_ca_layers[r].forward_masked(
@@ -626,14 +721,14 @@ impl FineI2P {
                 pixel_mask.clone(),
                 pt_mask.clone(),
             );
-            let pix_a = pix.clone();
+            let pix_a = tape.keep(|| pix.clone());
             pts = self.i2p_ca_layers[r].forward_masked(
                 pts,
                 pix.clone(),
                 pt_mask.clone(),
                 pixel_mask.clone(),
             );
-            let pts_a = pts.clone();
+            let pts_a = tape.keep(|| pts.clone());
             pix = self.img_sa_layers[r].forward_masked(
                 pix.clone(),
                 pix,
@@ -646,9 +741,13 @@ impl FineI2P {
                 pt_mask.clone(),
                 pt_mask.clone(),
             );
-            pix_states.push([pix_a, pix.clone()]);
-            pts_states.push([pts_a, pts.clone()]);
+            if let (Some(pix_a), Some(pts_a)) = (pix_a, pts_a) {
+                pix_states.push([pix_a, pix.clone()]);
+                pts_states.push([pts_a, pts.clone()]);
+            }
         }
+        // Eq. 12: D̂ = (M^I (M^P)ᵀ) ⊙ F^s_I (F^s_q)ᵀ / √D; as coded the masked entries are
+        // filled with −1e6 instead ([`FineScoreMask`])
         let [l, m, d] = pix.dims();
         let [_, n, _] = pts.dims();
         let scores = pix.matmul(pts.swap_dims(1, 2)).div_scalar((d as f64).sqrt()); // [L, m, n]
@@ -661,70 +760,16 @@ impl FineI2P {
                 .mask_fill(rows.bool_not(), FINE_MASK_VALUE)
                 .mask_fill(cols.bool_not(), FINE_MASK_VALUE)
         };
-        let log_assign =
+        let fine_log_assign =
             log_optimal_transport(masked.clone(), self.bin_score.val(), self.sinkhorn_iters);
-        (pix_states, pts_states, masked, log_assign)
+        let trace = tape.keep(|| MatchTrace { pix_states, pts_states });
+        (FineMatch { fine_scores_masked: masked, fine_log_assign }, trace)
     }
 
-    /// The whole fine forward.
-    pub fn forward(
-        &self,
-        input: FineInput,
-        candidates: &Candidates,
-        replay: &SamplingReplay,
-    ) -> FineOutput {
-        let FineInput { coarse: coarse_in, point_xy_float } = input;
-        let pt2node = coarse_in.pt2node.clone();
-        let pc = coarse_in.pc.clone();
-        let coarse = self.run_coarse(coarse_in);
-        let [_, ni1, np1] = coarse.log_assign.dims();
-        let grid_w = coarse.img_feat.dims()[3];
-        let b = coarse.log_assign.dims()[0];
-        let scores = coarse.log_assign.clone().detach().slice([0..b, 0..ni1 - 1, 0..np1 - 1]).exp();
-        let coarse_scores = match candidates {
-            Candidates::Predicted => {
-                let low = scores.clone().lower_elem(self.coarse_matching_thres);
-                scores.mask_fill(low, 0.0)
-            }
-            Candidates::GroundTruth { .. } => scores,
-        };
-        let features = self.features(&coarse, pt2node.clone());
-        let sampling = self.sample(
-            coarse_scores.clone(),
-            candidates,
-            pt2node,
-            coarse.node2proxy.clone(),
-            pc,
-            point_xy_float,
-            replay,
-            grid_w,
-        );
-        let (pix_in, pts_in) = self.gather_tokens(&features, &sampling);
-        let (pix_states, pts_states, fine_scores_masked, fine_log_assign) = self.match_candidates(
-            pix_in.clone(),
-            pts_in.clone(),
-            sampling.pixel_mask.clone(),
-            sampling.pt_mask.clone(),
-        );
-        FineOutput {
-            coarse,
-            coarse_scores,
-            features,
-            sampling,
-            pix_in,
-            pts_in,
-            pix_states,
-            pts_states,
-            fine_scores_masked,
-            fine_log_assign,
-        }
-    }
-}
-
-impl FineI2P {
     /// Test-time registration input: the evaluation forward (coarse scores thresholded,
     /// random patch fills drawn from `seed`) followed by the extraction of spec §5 steps 1–6
-    /// with the given count rule. Returns the forward's outputs and the kept 3-D/2-D pairs.
+    /// (Eq. 13–14) with the given count rule. Returns the forward's outputs and the kept
+    /// 3-D/2-D pairs.
     pub fn correspondences(
         &self,
         input: FineInput,
@@ -752,12 +797,63 @@ impl FineI2P {
     }
 }
 
+impl Traced for FineI2P {
+    type Input = FineRequest;
+    type Output = FineOutput;
+    type Trace = FineTrace;
+
+    fn run(&self, request: FineRequest, tape: Tape) -> (FineOutput, Option<FineTrace>) {
+        let FineRequest { input, candidates, replay } = request;
+        // 1. frozen coarse model
+        let coarse = self.run_coarse(input.coarse.clone());
+        // 2. coarse scores S
+        let coarse_scores = self.coarse_scores(&coarse.log_assign, &candidates);
+        // 3. fine features F_I'', F_P''
+        let (features, feature_trace) = self.features(
+            &coarse,
+            input.coarse.pt2node.clone(),
+            input.coarse.node2proxy.clone(),
+            tape,
+        );
+        // 4. candidates, resampled points, top-k patches
+        let grid_w = coarse.img_feat.dims()[3];
+        let sampling = self.sample(coarse_scores.clone(), &candidates, &input, &replay, grid_w);
+        // 5. candidate tokens
+        let tokens = self.gather_tokens(&features, &sampling);
+        let kept_tokens = tape.keep(|| tokens.clone());
+        // 6. masked interaction, Eq. 12 scores, fine OT
+        let (matched, match_trace) = self.match_candidates(
+            tokens,
+            sampling.pixel_mask.clone(),
+            sampling.pt_mask.clone(),
+            tape,
+        );
+        let FineMatch { fine_scores_masked, fine_log_assign } = matched;
+        let trace = match (feature_trace, kept_tokens, match_trace) {
+            (Some(features), Some(tokens), Some(matching)) => {
+                Some(FineTrace { features, tokens, matching, fine_scores_masked })
+            }
+            _ => None,
+        };
+        (FineOutput { coarse, coarse_scores, features, sampling, fine_log_assign }, trace)
+    }
+}
+
+/// The host-side choice of [`FineI2P::sample`], before its tensors are gathered.
+struct Picked {
+    b_idx: Vec<usize>,
+    n_idx: Vec<usize>,
+    pt_idx: Vec<i64>,
+    pt_mask: Vec<bool>,
+    top_patches: Vec<i64>,
+    patch_valid: Vec<bool>,
+}
+
 fn detach_coarse(o: CoarseOutput) -> CoarseOutput {
     CoarseOutput {
         img_feat: o.img_feat.detach(),
         pt_feat: o.pt_feat.detach(),
         node_feat: o.node_feat.detach(),
-        node2proxy: o.node2proxy,
         img_proxy: o.img_proxy.detach(),
         pt_proxy: o.pt_proxy.detach(),
         scores_raw: o.scores_raw.detach(),
@@ -772,7 +868,6 @@ fn lift_coarse(o: CoarseOutput, device: &Device) -> CoarseOutput {
         img_feat: if ad { o.img_feat.autodiff() } else { o.img_feat },
         pt_feat: f3(o.pt_feat),
         node_feat: f3(o.node_feat),
-        node2proxy: if ad { o.node2proxy.autodiff() } else { o.node2proxy },
         img_proxy: f3(o.img_proxy),
         pt_proxy: f3(o.pt_proxy),
         scores_raw: f3(o.scores_raw),
@@ -808,10 +903,16 @@ mod tests {
             Tensor::<2, Int>::from_data(TensorData::new(qm, [l, n]), &device).equal_elem(1);
         for mode in [FineScoreMask::Fill, FineScoreMask::Multiply] {
             let model = FineI2PConfig::tiny().with_score_mask(mode).init(&device);
-            let (_, _, masked, z) =
-                model.match_candidates(pix.clone(), pts.clone(), pix_mask.clone(), pt_mask.clone());
-            assert_eq!(z.dims(), [l, m + 1, n + 1]);
-            let v = masked.into_data().convert::<f32>().try_to_vec::<f32>().unwrap();
+            let tokens = CandidateTokens { pix: pix.clone(), pts: pts.clone() };
+            let (matched, _) =
+                model.match_candidates(tokens, pix_mask.clone(), pt_mask.clone(), Tape::Off);
+            assert_eq!(matched.fine_log_assign.dims(), [l, m + 1, n + 1]);
+            let v = matched
+                .fine_scores_masked
+                .into_data()
+                .convert::<f32>()
+                .try_to_vec::<f32>()
+                .unwrap();
             let want = if mode == FineScoreMask::Fill { FINE_MASK_VALUE as f32 } else { 0.0 };
             for c in 0..l {
                 for i in 0..m {
@@ -841,13 +942,16 @@ mod tests {
             Tensor::<2, Int>::from_data(TensorData::new(pm, [l, m]), &device).equal_elem(1);
         let pt_mask =
             Tensor::<2, Int>::from_data(TensorData::new(qm, [l, n]), &device).equal_elem(1);
-        let (_, _, _, a) =
-            model.match_candidates(pix.clone(), pts.clone(), pix_mask.clone(), pt_mask.clone());
+        let tokens = CandidateTokens { pix: pix.clone(), pts: pts.clone() };
+        let (a, _) = model.match_candidates(tokens, pix_mask.clone(), pt_mask.clone(), Tape::Off);
         let noise =
             |shape: [usize; 3]| Tensor::<3>::random(shape, Distribution::Normal(3.0, 5.0), &device);
         let pix2 = pix.slice_assign([0..l, 6..m, 0..d], noise([l, m - 6, d]));
         let pts2 = pts.slice_assign([0..l, 4..n, 0..d], noise([l, n - 4, d]));
-        let (_, _, _, b) = model.match_candidates(pix2, pts2, pix_mask, pt_mask);
-        a.into_data().assert_approx_eq::<f32>(&b.into_data(), Tolerance::absolute(1e-4));
+        let tokens = CandidateTokens { pix: pix2, pts: pts2 };
+        let (b, _) = model.match_candidates(tokens, pix_mask, pt_mask, Tape::Off);
+        a.fine_log_assign
+            .into_data()
+            .assert_approx_eq::<f32>(&b.fine_log_assign.into_data(), Tolerance::absolute(1e-4));
     }
 }

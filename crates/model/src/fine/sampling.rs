@@ -1,6 +1,7 @@
-//! Host-side candidate selection, point resampling and top-k patch selection (spec §2.6 f–h).
-//! These are small integer computations (≤ 40960 points, 80 × 256 scores); they run on the
-//! CPU and are replayable: given point indices and patch indices replace the draws.
+//! Host-side candidate selection, point resampling and top-k patch selection (spec §2.6 f–h,
+//! the paper's §3.5 "Coarse-to-Fine Sampling"). These are small integer computations
+//! (≤ 40960 points, 80 × 256 scores); they run on the CPU and are replayable: given point
+//! indices and patch indices replace the draws.
 
 /// Points of each proxy set, in stable order (points of a set in increasing original index,
 /// the order the fixtures record; `torch.sort` on CUDA behaves so in practice, README §2).
@@ -97,6 +98,72 @@ pub fn patch_pixels(patches: &[i64], patch_size: usize, patches_per_row: usize) 
     out
 }
 
+/// Step (f): the candidate sets `j` with `Σ_i S_ij > 0`, in `torch.where` order (batch-major,
+/// then set), as (batch, set) index pairs.
+///
+/// # Shapes
+/// - `select`: `[B, I, P]` row-major; outputs `[L]` each
+pub fn choose_candidates(select: &[f32], [b, ni, np]: [usize; 3]) -> (Vec<usize>, Vec<usize>) {
+    let (mut b_idx, mut n_idx) = (Vec::new(), Vec::new());
+    for bb in 0..b {
+        for j in 0..np {
+            let col: f32 = (0..ni).map(|i| select[(bb * ni + i) * np + j]).sum();
+            if col > 0.0 {
+                b_idx.push(bb);
+                n_idx.push(j);
+            }
+        }
+    }
+    (b_idx, n_idx)
+}
+
+/// Step (g): `n` points of every candidate set and the point mask `M^P` ([`PointSets::sample`]).
+///
+/// # Shapes
+/// - `sets`: one per sample; `b_idx`, `n_idx`: `[L]`; outputs `[L·n]` each
+pub fn resample_points(
+    sets: &[PointSets],
+    b_idx: &[usize],
+    n_idx: &[usize],
+    n: usize,
+) -> (Vec<i64>, Vec<bool>) {
+    let mut pt_idx = Vec::with_capacity(b_idx.len() * n);
+    let mut pt_mask = Vec::with_capacity(b_idx.len() * n);
+    for (&bb, &j) in b_idx.iter().zip(n_idx) {
+        let (idx, mask) = sets[bb].sample(j, n);
+        pt_idx.extend(idx);
+        pt_mask.extend(mask);
+    }
+    (pt_idx, pt_mask)
+}
+
+/// Step (h): the `k` patches ranking highest in each candidate's column of `rank`, and whether
+/// each is valid (a positive rank: the pixel mask `M^I`); an invalid slot gets a random patch
+/// from `rng`, as the reference fills it.
+///
+/// # Shapes
+/// - `rank`: `[B, I, P]` row-major; `b_idx`, `n_idx`: `[L]`; outputs `[L·k]` each
+pub fn choose_patches(
+    rank: &[f32],
+    [ni, np]: [usize; 2],
+    b_idx: &[usize],
+    n_idx: &[usize],
+    k: usize,
+    rng: &mut SplitMix64,
+) -> (Vec<i64>, Vec<bool>) {
+    let mut top_patches = Vec::with_capacity(b_idx.len() * k);
+    let mut patch_valid = Vec::with_capacity(b_idx.len() * k);
+    for (&bb, &j) in b_idx.iter().zip(n_idx) {
+        let col: Vec<f32> = (0..ni).map(|i| rank[(bb * ni + i) * np + j]).collect();
+        for (t, v) in topk_desc(&col, k) {
+            let valid = v > 0.0;
+            patch_valid.push(valid);
+            top_patches.push(if valid { t as i64 } else { rng.below(ni) as i64 });
+        }
+    }
+    (top_patches, patch_valid)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -119,6 +186,28 @@ mod tests {
         assert_eq!(mask, vec![true, true]);
         let (_, mask) = sets.sample(2, 2);
         assert_eq!(mask, vec![false, false]);
+    }
+
+    #[test]
+    fn candidates_points_and_patches() {
+        // B = 2, I = 3, P = 2; sample 0: set 1 has mass; sample 1: both sets
+        let s = [0.0, 0.2, 0.0, 0.3, 0.0, 0.0, 0.5, 0.1, 0.0, 0.0, 0.0, 0.4];
+        let (b_idx, n_idx) = choose_candidates(&s, [2, 3, 2]);
+        assert_eq!((b_idx.clone(), n_idx.clone()), (vec![0, 1, 1], vec![1, 0, 1]));
+        // each candidate's patches by its column: (0, 1) → patches 1, 0 (0.3, 0.2); (1, 0) →
+        // patch 0, then an invalid slot with a random fill; (1, 1) → patches 2, 0
+        let mut rng = SplitMix64(3);
+        let (top, valid) = choose_patches(&s, [3, 2], &b_idx, &n_idx, 2, &mut rng);
+        assert_eq!(&top[..2], &[1, 0]);
+        assert_eq!(valid, vec![true, true, true, false, true, true]);
+        assert_eq!(top[2], 0);
+        assert!(top[3] < 3, "a random fill stays on the grid");
+        assert_eq!(&top[4..], &[2, 0]);
+        // points: sample 0's set 1 and sample 1's sets 0 and 1
+        let sets = [PointSets::new(&[0, 1], &[0, 1], 2), PointSets::new(&[1, 0, 1], &[0, 1], 2)];
+        let (idx, mask) = resample_points(&sets, &b_idx, &n_idx, 2);
+        assert_eq!(idx, vec![1, 1, 1, 1, 0, 2]);
+        assert_eq!(mask, vec![true, false, true, false, true, true]);
     }
 
     #[test]

@@ -31,6 +31,10 @@ pub fn knn_indices(xyz: Tensor<3>, k: usize) -> Tensor<3, Int> {
 /// Index of the nearest `targets` point (Euclidean) for every `points` point, as the
 /// reference's `topk(norm(node − proxy), 1, largest=False)`.
 ///
+/// The test oracle of the node → proxy map: the model takes that map from its input (the data
+/// crate's `sampling::node_to_proxy`, computed once per sample), and the parity and batcher
+/// tests check the two agree.
+///
 /// # Shapes
 /// - `points`: `[B, 3, M]`
 /// - `targets`: `[B, 3, P]`

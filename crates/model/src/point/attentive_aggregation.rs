@@ -8,7 +8,7 @@ use cfi2p_kernels::{group_softmax_sum, pointwise_conv1d};
 
 /// Attentive aggregation, the reference `GroupPointTransformer(d, d)` (`PointNN.py`): pools
 /// variable-size groups of members (points) into their centres (nodes) with vector attention
-/// and a per-group, per-channel softmax.
+/// and a per-group, per-channel softmax: the paper's Eq. 7.
 ///
 /// For member i of centre g(i): `q = w_qs(fc1_1(h_g))`, `k = w_ks(fc1_0(f_i))`,
 /// `v = w_vs(fc1_0(f_i))`, `δ = fc_delta(p_i − c_g)`, `e = fc_gamma(q − k + δ) / √d`;

@@ -16,6 +16,6 @@ pub use conv_bn_relu_res1d::{
 pub use knn_point_transformer::{KnnPointTransformer, KnnPointTransformerConfig, LinearReluLinear};
 pub use mini_pointnet::{ConvBnAct1d, MiniPointNet, MiniPointNetConfig};
 pub use point_transformer::{
-    PointEmbeddings, PointEmbeddingsOutput, PointTransformer, PointTransformerConfig,
-    PointTransformerOutput,
+    PointEmbeddings, PointEmbeddingsOutput, PointInput, PointTrace, PointTransformer,
+    PointTransformerConfig, PointTransformerOutput, PointTransformerTrace,
 };

@@ -6,7 +6,7 @@ use super::{
 };
 use cfi2p_kernels::index::gather_columns;
 
-use crate::ops::nearest_indices;
+use crate::trace::{Tape, Traced};
 use crate::transformer::{Block, BlockConfig};
 
 /// Reference `PointTransformer` (`PointViT.py`): the two-level hierarchy points → nodes →
@@ -68,22 +68,31 @@ pub struct PointTransformer {
     pub sa_encoder_layers: Vec<Block>,
 }
 
-/// Outputs of [`PointEmbeddings`] plus, when traced, every intermediate of spec §2.4.
+/// Inputs of the point branch (one batch).
+#[derive(Debug, Clone)]
+pub struct PointInput {
+    /// Points, `[B, 3, N]`.
+    pub pc: Tensor<3>,
+    /// Nodes in FPS order (the first P are the proxies), `[B, 3, M]`.
+    pub node: Tensor<3>,
+    /// Nearest node of every point, `[B, N]` (values in `0..M`).
+    pub pt2node: Tensor<2, Int>,
+    /// Nearest proxy of every node, `[B, M]` (values in `0..P`).
+    pub node2proxy: Tensor<2, Int>,
+}
+
+/// Outputs of [`PointEmbeddings`].
 #[derive(Debug, Clone)]
 pub struct PointEmbeddingsOutput {
     /// Proxy features after AA proxy, `[B, P, d]` (token layout).
     pub proxy_feat: Tensor<3>,
-    /// Nearest proxy of every node, `[B, M]`.
-    pub node2proxy: Tensor<2, Int>,
     /// F_P', `[B, d, N]`.
     pub pt_feat: Tensor<3>,
     /// Node features after the kNN layers, `[B, d, M]`.
     pub node_feat: Tensor<3>,
-    /// Intermediates (only from [`PointEmbeddings::forward_traced`]).
-    pub trace: Option<PointTrace>,
 }
 
-/// Intermediates of the point branch (fixture names in `coarse.safetensors`).
+/// Intermediates of the point embeddings (fixture names in `coarse.safetensors`).
 #[derive(Debug, Clone)]
 pub struct PointTrace {
     /// `raw_point_mlp(pc)`, `[B, d, N]`.
@@ -111,9 +120,16 @@ pub struct PointTrace {
 pub struct PointTransformerOutput {
     /// Point proxies after the self-attention blocks, `[B, P, d]`.
     pub proxy: Tensor<3>,
-    /// Embedding outputs (proxy features before the blocks, node2proxy, F_P', nodes).
+    /// Embedding outputs (proxy features before the blocks, F_P', nodes).
     pub embeddings: PointEmbeddingsOutput,
-    /// After each self-attention block (only when traced), `[B, P, d]`.
+}
+
+/// Intermediates of the point branch.
+#[derive(Debug, Clone)]
+pub struct PointTransformerTrace {
+    /// The embeddings' intermediates.
+    pub embeddings: PointTrace,
+    /// After each self-attention block, `[B, P, d]`.
     pub sa_states: Vec<Tensor<3>>,
 }
 
@@ -155,33 +171,19 @@ impl PointTransformerConfig {
 
 impl PointEmbeddings {
     /// # Shapes
-    /// - `pc`: `[B, 3, N]`, `node`: `[B, 3, M]`, `pt2node`: `[B, N]` (values in `0..M`)
-    pub fn forward(
-        &self,
-        pc: Tensor<3>,
-        node: Tensor<3>,
-        pt2node: Tensor<2, Int>,
-    ) -> PointEmbeddingsOutput {
-        self.forward_inner(pc, node, pt2node, false)
+    /// See [`PointInput`] and [`PointEmbeddingsOutput`].
+    pub fn forward(&self, input: PointInput) -> PointEmbeddingsOutput {
+        self.run(input, Tape::Off).0
     }
+}
 
-    /// [`PointEmbeddings::forward`] keeping every intermediate in `trace`.
-    pub fn forward_traced(
-        &self,
-        pc: Tensor<3>,
-        node: Tensor<3>,
-        pt2node: Tensor<2, Int>,
-    ) -> PointEmbeddingsOutput {
-        self.forward_inner(pc, node, pt2node, true)
-    }
+impl Traced for PointEmbeddings {
+    type Input = PointInput;
+    type Output = PointEmbeddingsOutput;
+    type Trace = PointTrace;
 
-    fn forward_inner(
-        &self,
-        pc: Tensor<3>,
-        node: Tensor<3>,
-        pt2node: Tensor<2, Int>,
-        trace: bool,
-    ) -> PointEmbeddingsOutput {
+    fn run(&self, input: PointInput, tape: Tape) -> (PointEmbeddingsOutput, Option<PointTrace>) {
+        let PointInput { pc, node, pt2node, node2proxy } = input;
         let [_, _, m] = node.dims();
         let p = self.num_proxy;
         assert!(p <= m, "point embeddings: num_proxy={p} > number of nodes {m}");
@@ -189,7 +191,8 @@ impl PointEmbeddings {
         // 1. shared MiniPointNet on points and on nodes
         let x_feat_raw = self.raw_point_mlp.forward(pc.clone()); // [B, d, N]
         let node_feat_raw = self.raw_point_mlp.forward(node.clone()); // [B, d, M]
-        // 2. pooling and feedback, twice (SO-Net style)
+        // 2. pooling and feedback, twice (SO-Net style); AA is the paper's Eq. 7 over the sets
+        // of Eq. 6
         let feedback = |mlp: &MiniPointNet, x_feat: Tensor<3>, node_feat: Tensor<3>| {
             let back = gather_columns(node_feat, pt2node.clone()); // [B, d, N]
             mlp.forward(Tensor::cat(vec![x_feat, back], 1)) // [B, d, N]
@@ -224,24 +227,22 @@ impl PointEmbeddings {
         if let Some(knn) = &knn_idx {
             for layer in &self.knn_transformers {
                 node_feat = layer.forward_with_neighbours(node.clone(), node_feat, knn.clone());
-                if trace {
-                    knn_states.push(node_feat.clone());
-                }
+                tape.push(&mut knn_states, &node_feat);
             }
         }
-        // 4. proxies = the first P nodes; every node to its nearest proxy
+        // 4. proxies = the first P nodes; `node2proxy` (every node's nearest proxy) comes with
+        // the batch, computed once by the data crate for the targets and the model alike
         let proxy = node.clone().narrow(2, 0, p); // [B, 3, P]
         let proxy_feat = node_feat.clone().narrow(2, 0, p); // [B, d, P]
-        let node2proxy = nearest_indices(node.clone(), proxy.clone()); // [B, M]
-        // 5. AA proxy (nodes → proxies)
+        // 5. AA proxy (nodes → proxies, Eq. 7)
         let proxy_aa = self.group_transformer_proxy.forward(
             node,
             node_feat.clone(),
             proxy,
             proxy_feat,
-            node2proxy.clone(),
+            node2proxy,
         );
-        let trace = trace.then(|| PointTrace {
+        let trace = tape.keep(|| PointTrace {
             x_feat_raw,
             node_feat_raw,
             node_feat_aa0: node_aa0,
@@ -252,62 +253,47 @@ impl PointEmbeddings {
             knn_idx: knn_idx.expect("traced point embeddings need at least one kNN layer"),
             proxy_feat_aa: proxy_aa.clone(),
         });
-        PointEmbeddingsOutput {
-            proxy_feat: proxy_aa.swap_dims(1, 2),
-            node2proxy,
-            pt_feat,
-            node_feat,
-            trace,
-        }
+        (PointEmbeddingsOutput { proxy_feat: proxy_aa.swap_dims(1, 2), pt_feat, node_feat }, trace)
     }
 }
 
 impl PointTransformer {
     /// # Shapes
-    /// - `pc`: `[B, 3, N]`, `node`: `[B, 3, M]`, `pt2node`: `[B, N]`
+    /// - input: see [`PointInput`]
     /// - output proxies: `[B, P, d]`
-    pub fn forward(
-        &self,
-        pc: Tensor<3>,
-        node: Tensor<3>,
-        pt2node: Tensor<2, Int>,
-    ) -> PointTransformerOutput {
-        self.forward_inner(pc, node, pt2node, false)
+    pub fn forward(&self, input: PointInput) -> PointTransformerOutput {
+        self.run(input, Tape::Off).0
     }
+}
 
-    /// [`PointTransformer::forward`] keeping every intermediate.
-    pub fn forward_traced(
-        &self,
-        pc: Tensor<3>,
-        node: Tensor<3>,
-        pt2node: Tensor<2, Int>,
-    ) -> PointTransformerOutput {
-        self.forward_inner(pc, node, pt2node, true)
-    }
+impl Traced for PointTransformer {
+    type Input = PointInput;
+    type Output = PointTransformerOutput;
+    type Trace = PointTransformerTrace;
 
-    fn forward_inner(
+    fn run(
         &self,
-        pc: Tensor<3>,
-        node: Tensor<3>,
-        pt2node: Tensor<2, Int>,
-        trace: bool,
-    ) -> PointTransformerOutput {
-        let embeddings = self.embeddings.forward_inner(pc, node, pt2node, trace);
+        input: PointInput,
+        tape: Tape,
+    ) -> (PointTransformerOutput, Option<PointTransformerTrace>) {
+        let (embeddings, embeddings_trace) = self.embeddings.run(input, tape);
         let mut proxy = embeddings.proxy_feat.clone();
         let mut sa_states = Vec::new();
+        // Eq. 8: global self-attention on the proxies
         for block in &self.sa_encoder_layers {
             proxy = block.forward(proxy.clone(), proxy);
-            if trace {
-                sa_states.push(proxy.clone());
-            }
+            tape.push(&mut sa_states, &proxy);
         }
-        PointTransformerOutput { proxy, embeddings, sa_states }
+        let trace =
+            embeddings_trace.map(|embeddings| PointTransformerTrace { embeddings, sa_states });
+        (PointTransformerOutput { proxy, embeddings }, trace)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::ops::nearest_indices;
     use burn::tensor::Distribution;
 
     #[test]
@@ -327,21 +313,17 @@ mod tests {
         // every point to node (i mod m): every node owns itself
         let idx: Vec<i32> = (0..b * n).map(|i| ((i % n) % m) as i32).collect();
         let pt2node = Tensor::<2, Int>::from_data(TensorData::new(idx, [b, n]), &device);
-        let out = net.forward_traced(pc, node, pt2node);
+        let node2proxy = nearest_indices(node.clone(), node.clone().narrow(2, 0, p));
+        let input = PointInput { pc, node, pt2node, node2proxy };
+        let (out, trace) = net.forward_traced(input.clone());
         assert_eq!(out.proxy.dims(), [b, p, d]);
         assert_eq!(out.embeddings.pt_feat.dims(), [b, d, n]);
         assert_eq!(out.embeddings.node_feat.dims(), [b, d, m]);
-        assert_eq!(out.embeddings.node2proxy.dims(), [b, m]);
-        let trace = out.embeddings.trace.unwrap();
-        assert_eq!(trace.knn_idx.dims(), [b, m, k]);
-        assert_eq!(trace.node_feat_knn.len(), 2);
-        assert_eq!(out.sa_states.len(), 1);
-        // a proxy is its own nearest proxy
-        let n2p = out.embeddings.node2proxy.into_data().try_to_vec::<i32>().unwrap();
-        for bb in 0..b {
-            for j in 0..p {
-                assert_eq!(n2p[bb * m + j], j as i32);
-            }
-        }
+        assert_eq!(trace.embeddings.knn_idx.dims(), [b, m, k]);
+        assert_eq!(trace.embeddings.node_feat_knn.len(), 2);
+        assert_eq!(trace.sa_states.len(), 1);
+        // the plain forward keeps nothing and agrees with the traced one
+        let plain = net.forward(input);
+        assert_eq!(plain.proxy.into_data(), out.proxy.into_data());
     }
 }

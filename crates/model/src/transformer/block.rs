@@ -5,7 +5,8 @@ use super::{Attention, AttentionConfig, Mlp, MlpConfig};
 
 /// The one softmax-attention block of the model (reference `Block`; `MaskAttention` when given
 /// masks): pre-LN with the **same** `attention_norm` for the query input `x` and the key/value
-/// input `y`, then a residual MLP.
+/// input `y`, then a residual MLP. Self-attention is the paper's Eq. 8; the masked
+/// cross-attention of the fine stage its Eq. 10–11.
 ///
 /// `x ← x + Drop(Out(MHA(LN1(x), LN1(y))))`, `x ← x + MLP(LN2(x))`.
 #[derive(Config, Debug)]
