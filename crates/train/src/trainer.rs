@@ -348,11 +348,124 @@ struct StageRun<'a> {
     run_dir: &'a Path,
     stage_dir: PathBuf,
     metrics: PathBuf,
+    steps_per_epoch: usize,
     total: usize,
     quiet: bool,
 }
 
-impl StageRun<'_> {
+impl<'a> StageRun<'a> {
+    /// The stage's settings and data for a train split of `train_len` samples.
+    fn open(
+        config: &'a ExperimentConfig,
+        kind: StageKind,
+        (device, backend): (&'a Device, Backend),
+        run_dir: &'a Path,
+        train_len: usize,
+        options: &TrainOptions,
+    ) -> Result<Self> {
+        let (stage, schedule) = stage_config(config, kind);
+        let steps_per_epoch = train_len / stage.batch_size;
+        if steps_per_epoch == 0 {
+            return Err(TrainError::Other(format!(
+                "the train split has {train_len} samples, fewer than the {} batch size {}",
+                kind.name(),
+                stage.batch_size
+            )));
+        }
+        let eval_set = match stage.eval_every_steps {
+            Some(_) => Some(open_split(config, config.evaluation.split.into())?),
+            None => None,
+        };
+        Ok(StageRun {
+            config,
+            kind,
+            stage,
+            schedule,
+            device,
+            backend,
+            batcher: batcher(config)?,
+            val_set: open_source(config, Split::Val)?,
+            eval_set,
+            run_dir,
+            stage_dir: run_dir.join(kind.name()),
+            metrics: run_dir.join(METRICS),
+            steps_per_epoch,
+            total: (stage.epochs * steps_per_epoch).min(stage.max_steps.unwrap_or(usize::MAX)),
+            quiet: options.quiet,
+        })
+    }
+
+    /// The model, optimizer and loop state of the stage's last checkpoint, or fresh ones
+    /// (`true` when fresh).
+    fn resume_or_start<M: Trainable>(
+        &self,
+        model_cfg: &M::Cfg,
+        init: &impl Fn(&M::Cfg) -> M,
+        start_elapsed_s: f64,
+    ) -> Result<(M, ModuleOptimizer, LoopState, bool)> {
+        let last = self.stage_dir.join(LAST);
+        let seed = self.config.train.seed;
+        if !last.is_file() {
+            let state = LoopState {
+                stage: self.kind.name().into(),
+                step: 0,
+                epoch: 0,
+                batch_in_epoch: 0,
+                seed,
+                best_val: None,
+                val_loss: None,
+                elapsed_s: start_elapsed_s,
+            };
+            return Ok((init(model_cfg), optimizer(&self.config.optimizer), state, true));
+        }
+        let dir = self.stage_dir.join(checkpoint::read_pointer(&last)?.dir);
+        let (model, _) = checkpoint::load_model(&dir, Some(model_cfg), |c: &M::Cfg| init(c))?;
+        let (optim, state) =
+            checkpoint::load_training_state(&dir, optimizer(&self.config.optimizer))?;
+        if state.seed != seed || state.stage != self.kind.name() {
+            return Err(TrainError::checkpoint(&last, "loop state of another stage or seed"));
+        }
+        Ok((model, optim, state, false))
+    }
+
+    /// Validates, logs and records the loss, and returns whether this model is the new best
+    /// (always, with `best = "last"`).
+    fn validation_point<M: Trainable>(
+        &self,
+        model: &M,
+        state: &mut LoopState,
+        outcome: &mut StageOutcome,
+        epoch: usize,
+        progress: &Progress,
+    ) -> Result<bool> {
+        let (val, empty) = self.validate(model)?;
+        if !self.quiet {
+            progress.println(&format!(
+                "{} step {} validation loss {}",
+                self.kind.name(),
+                state.step,
+                format_loss(val)
+            ));
+        }
+        self.record(state, epoch, Line::Val { loss: val, empty })?;
+        outcome.val_losses.push((state.step, val));
+        state.val_loss = val;
+        let better = match (self.stage.best, val, state.best_val) {
+            (BestCheckpoint::Last, _, _) => true,
+            (_, Some(v), Some((_, b))) => v < b,
+            (_, Some(_), None) => true,
+            (_, None, _) => false,
+        };
+        if better {
+            state.best_val = val.map(|v| (state.step, v));
+        }
+        if state.step > 0 {
+            // one point is not a curve
+            plot_losses(&self.metrics, &self.run_dir.join(LOSS_PNG))?;
+        }
+        Ok(better)
+    }
+
     /// One optimizer step on a batch: the loss, the fine candidate count and the learning rate.
     fn train_step<M: Trainable>(
         &self,
@@ -486,8 +599,8 @@ enum Line {
     Val { loss: Option<f32>, empty: usize },
 }
 
-/// Trains a stage, or resumes it from its last checkpoint: train → validate → checkpoint,
-/// with the test protocol at each validation when `eval_every_steps` divides the step.
+/// Trains a stage, or resumes it from its last checkpoint: train → validate → evaluate →
+/// checkpoint, with the test protocol at each evaluation step when `eval_every_steps` is set.
 fn run_stage<M: Trainable>(
     run_dir: &Path,
     config: &ExperimentConfig,
@@ -498,108 +611,46 @@ fn run_stage<M: Trainable>(
     options: &TrainOptions,
 ) -> Result<StageOutcome> {
     let kind = M::KIND;
-    let (stage, schedule) = stage_config(config, kind);
     let train_set = open_source(config, Split::Train)?;
-    let steps_per_epoch = train_set.len() / stage.batch_size;
-    if steps_per_epoch == 0 {
-        return Err(TrainError::Other(format!(
-            "the train split has {} samples, fewer than the {} batch size {}",
-            train_set.len(),
-            kind.name(),
-            stage.batch_size
-        )));
-    }
-    let eval_set = match stage.eval_every_steps {
-        Some(_) => Some(open_split(config, config.evaluation.split.into())?),
-        None => None,
-    };
-    let run = StageRun {
-        config,
-        kind,
-        stage,
-        schedule,
-        device,
-        backend,
-        batcher: batcher(config)?,
-        val_set: open_source(config, Split::Val)?,
-        eval_set,
-        run_dir,
-        stage_dir: run_dir.join(kind.name()),
-        metrics: run_dir.join(METRICS),
-        total: (stage.epochs * steps_per_epoch).min(stage.max_steps.unwrap_or(usize::MAX)),
-        quiet: options.quiet,
-    };
-    let total = run.total;
-    let seed = config.train.seed;
-
-    // fresh or resumed
-    let last = run.stage_dir.join(LAST);
-    let (mut model, mut optim, mut state) = if last.is_file() {
-        let dir = run.stage_dir.join(checkpoint::read_pointer(&last)?.dir);
-        let (model, _) = checkpoint::load_model(&dir, Some(model_cfg), |c: &M::Cfg| init(c))?;
-        let (optim, state) = checkpoint::load_training_state(&dir, optimizer(&config.optimizer))?;
-        (model, optim, state)
-    } else {
-        let state = LoopState {
-            stage: kind.name().into(),
-            step: 0,
-            epoch: 0,
-            batch_in_epoch: 0,
-            seed,
-            best_val: None,
-            val_loss: None,
-            elapsed_s: start_elapsed_s,
-        };
-        (init(model_cfg), optimizer(&config.optimizer), state)
-    };
-    if state.seed != seed || state.stage != kind.name() {
-        return Err(TrainError::checkpoint(&last, "loop state of another stage or seed"));
-    }
+    let run = StageRun::open(config, kind, (device, backend), run_dir, train_set.len(), options)?;
+    let stage = run.stage;
+    let (mut model, mut optim, mut state, fresh) =
+        run.resume_or_start(model_cfg, &init, start_elapsed_s)?;
     let mut outcome = StageOutcome {
         train_losses: Vec::new(),
         val_losses: Vec::new(),
         best: state.best_val,
         steps_done: state.step,
-        total_steps: total,
+        total_steps: run.total,
         best_checkpoint: None,
     };
     let progress =
-        Progress::new(kind.name(), state.step, total, state.epoch, stage.epochs, options.quiet);
-    let say = |line: String| {
-        if !run.quiet {
-            progress.println(&line);
-        }
-    };
+        Progress::new(kind.name(), state.step, run.total, state.epoch, stage.epochs, run.quiet);
     // the wall-time count continues from the checkpoint: the time since it is lost with a kill
     let (segment, base_elapsed) = (Instant::now(), state.elapsed_s);
     let clock =
         |state: &mut LoopState| state.elapsed_s = base_elapsed + segment.elapsed().as_secs_f64();
 
-    if state.step == 0 && !last.is_file() {
-        let (val, empty) = run.validate(&model)?;
-        say(format!("{} step 0 validation loss {}", kind.name(), format_loss(val)));
-        run.record(&state, 0, Line::Val { loss: val, empty })?;
-        outcome.val_losses.push((0, val));
-        state.val_loss = val;
-        state.best_val = val.map(|v| (0, v));
+    if fresh {
+        run.validation_point(&model, &mut state, &mut outcome, 0, &progress)?;
         clock(&mut state);
         run.evaluate_registration(&model, &state)?;
         clock(&mut state);
         run.checkpoint(&model, model_cfg, &optim, &state, true)?;
     }
 
-    let remaining = total.saturating_sub(state.step);
+    let remaining = run.total.saturating_sub(state.step);
     let from = (state.epoch, state.batch_in_epoch);
     std::thread::scope(|scope| -> Result<()> {
         // the receiver lives in this closure, so an early return unblocks the loader
         let (tx, rx) = mpsc::sync_channel(1);
         let train_set = &train_set;
-        let data_seed = config.data.seed;
+        let (data_seed, steps_per_epoch) = (config.data.seed, run.steps_per_epoch);
         scope.spawn(move || {
             prefetch(train_set, data_seed, stage.batch_size, steps_per_epoch, from, remaining, tx)
         });
         let mut tick = Instant::now();
-        while state.step < total {
+        while state.step < run.total {
             if options.stop_after_step.is_some_and(|s| state.step >= s) {
                 break;
             }
@@ -609,54 +660,27 @@ fn run_stage<M: Trainable>(
             let (next, loss, candidates, lr) =
                 run.train_step(model, &mut optim, &state, samples)?;
             model = next;
-            let epoch = state.epoch;
-            state.step += 1;
-            state.batch_in_epoch += 1;
-            if state.batch_in_epoch == steps_per_epoch {
-                state.epoch += 1;
-                state.batch_in_epoch = 0;
-            }
+            let epoch = advance(&mut state, run.steps_per_epoch);
             let samples_per_s = stage.batch_size as f64 / tick.elapsed().as_secs_f64().max(1e-9);
             tick = Instant::now();
             outcome.train_losses.push((state.step, loss));
             progress.step(state.step, epoch, loss, lr, samples_per_s);
             run.record(&state, epoch, Line::Train { loss, lr, samples_per_s, candidates })?;
 
-            // 2. validate, evaluate, checkpoint
-            let at_end = state.step == total;
-            let validate_now = state.step.is_multiple_of(stage.val_every_steps) || at_end;
-            let evaluate_now =
-                stage.eval_every_steps.is_some_and(|k| state.step.is_multiple_of(k)) || at_end;
-            let mut better = false;
-            if validate_now {
-                let (val, empty) = run.validate(&model)?;
-                say(format!(
-                    "{} step {} validation loss {}",
-                    kind.name(),
-                    state.step,
-                    format_loss(val)
-                ));
-                run.record(&state, epoch, Line::Val { loss: val, empty })?;
-                outcome.val_losses.push((state.step, val));
-                state.val_loss = val;
-                better = match (stage.best, val, state.best_val) {
-                    (BestCheckpoint::Last, _, _) => true,
-                    (_, Some(v), Some((_, b))) => v < b,
-                    (_, Some(_), None) => true,
-                    (_, None, _) => false,
-                };
-                if better {
-                    state.best_val = val.map(|v| (state.step, v));
-                }
-                plot_losses(&run.metrics, &run_dir.join(LOSS_PNG))?;
-            }
-            if evaluate_now {
+            // 2. validate
+            let at_end = state.step == run.total;
+            let step = state.step;
+            let every = |k: Option<usize>| k.is_some_and(|k| step.is_multiple_of(k));
+            let validate_now = every(Some(stage.val_every_steps)) || at_end;
+            let better = validate_now
+                && run.validation_point(&model, &mut state, &mut outcome, epoch, &progress)?;
+            // 3. evaluate registration
+            if every(stage.eval_every_steps) || at_end {
                 clock(&mut state);
                 run.evaluate_registration(&model, &state)?;
             }
-            if validate_now
-                || stage.checkpoint_every_steps.is_some_and(|k| state.step.is_multiple_of(k))
-            {
+            // 4. checkpoint
+            if validate_now || every(stage.checkpoint_every_steps) {
                 if !validate_now {
                     state.val_loss = None;
                 }
@@ -671,6 +695,18 @@ fn run_stage<M: Trainable>(
     outcome.steps_done = state.step;
     outcome.best_checkpoint = checkpoint::resolve(&run.stage_dir).ok();
     Ok(outcome)
+}
+
+/// Counts a finished step in `state` and returns the epoch it belonged to.
+fn advance(state: &mut LoopState, steps_per_epoch: usize) -> usize {
+    let epoch = state.epoch;
+    state.step += 1;
+    state.batch_in_epoch += 1;
+    if state.batch_in_epoch == steps_per_epoch {
+        state.epoch += 1;
+        state.batch_in_epoch = 0;
+    }
+    epoch
 }
 
 /// A validation loss for the log: `none` when no batch had candidates to score.
