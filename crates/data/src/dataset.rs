@@ -200,9 +200,11 @@ fn keyframes_in_range(
 }
 
 /// Counts of a dataset screening: samples kept, rejected (with the reason) and how clouds were
-/// accumulated.
+/// accumulated. Without a screening (`screened` false) `kept` counts the listed samples, any
+/// of which may still be rejected when first read.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct DatasetSummary {
+    pub screened: bool,
     pub kept: usize,
     pub rejected: BTreeMap<String, usize>,
     pub accumulation: BTreeMap<String, usize>,
@@ -210,6 +212,13 @@ pub struct DatasetSummary {
 
 impl std::fmt::Display for DatasetSummary {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if !self.screened {
+            return write!(
+                f,
+                "{} samples listed, not screened: a bad one is an error when it is first read",
+                self.kept
+            );
+        }
         write!(f, "{} samples kept", self.kept)?;
         for (reason, n) in &self.rejected {
             write!(f, ", {n} rejected ({reason})")?;
@@ -332,7 +341,7 @@ impl NuScenesDataset {
             .into_par_iter()
             .map(|i| self.get_with_accumulation(i, 0).map(|(_, a)| a))
             .collect();
-        let mut summary = DatasetSummary::default();
+        let mut summary = DatasetSummary { screened: true, ..DatasetSummary::default() };
         let mut kept = Vec::new();
         for (sample, outcome) in self.samples.drain(..).zip(outcomes) {
             match outcome {

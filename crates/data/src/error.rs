@@ -30,11 +30,30 @@ pub enum DataError {
     #[error("pose file {path}, line {line}: {reason}")]
     Poses { path: PathBuf, line: usize, reason: String },
     /// A Velodyne `.bin` whose size is not a whole number of records.
-    #[error("velodyne file {path} is {len} bytes, not a multiple of {record} (truncated?)")]
-    OddSizedScan { path: PathBuf, len: u64, record: usize },
+    #[error("{what} {path} is {len} bytes, not a multiple of {record} (truncated?)")]
+    OddSizedScan { path: PathBuf, what: &'static str, len: u64, record: usize },
     /// A point with a NaN or infinite coordinate.
     #[error("{path}: point {index} is not finite ({value:?})")]
     NonFinitePoint { path: PathBuf, index: usize, value: [f32; 3] },
+    /// A finite point further out than any sensor sees (typically a float64 file read as
+    /// float32, which gives finite values up to ~1e19).
+    #[error(
+        "{path}: point {index} at {value:?} is beyond ±{limit_m} m on an axis (float64 data read as float32?)"
+    )]
+    PointOutOfRange { path: PathBuf, index: usize, value: [f32; 3], limit_m: f32 },
+    /// An image whose size contradicts its calibration.
+    #[error(
+        "image {path} is {width}×{height}: with its calibration the principal point lands at ({cx:.1}, {cy:.1}) of the {crop_width}×{crop_height} crop, outside it (does the image size match the calibration?)"
+    )]
+    ImageCalibrationMismatch {
+        path: PathBuf,
+        width: usize,
+        height: usize,
+        cx: f32,
+        cy: f32,
+        crop_width: usize,
+        crop_height: usize,
+    },
     /// A cloud with too few points for the processing step that needs them.
     #[error("{path}: {what}")]
     TooFewPoints { path: PathBuf, what: String },
@@ -83,6 +102,8 @@ impl DataError {
             Self::Poses { .. } => "bad pose file",
             Self::OddSizedScan { .. } => "truncated scan",
             Self::NonFinitePoint { .. } => "non-finite point",
+            Self::PointOutOfRange { .. } => "point out of range",
+            Self::ImageCalibrationMismatch { .. } => "image size contradicts the calibration",
             Self::TooFewPoints { .. } => "too few points",
             Self::Image { .. } => "undecodable image",
             Self::ImageTooSmall { .. } => "image smaller than the crop",

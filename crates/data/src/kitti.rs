@@ -264,11 +264,7 @@ pub fn read_cloud_npy(path: &Path) -> Result<NpyCloud, DataError> {
     }
     let row = |r: usize| &array.data[r * m..(r + 1) * m];
     let points: Vec<[f32; 3]> = (0..m).map(|i| [row(0)[i], row(1)[i], row(2)[i]]).collect();
-    if let Some((index, p)) =
-        points.iter().enumerate().find(|(_, p)| !p.iter().all(|v| v.is_finite()))
-    {
-        return Err(DataError::NonFinitePoint { path: path.to_path_buf(), index, value: *p });
-    }
+    crate::process::check_cloud(path, &points)?;
     let intensity = if rows >= 4 { row(3).to_vec() } else { vec![0.0; m] };
     let normals = if rows == 7 {
         (0..m).map(|i| [row(4)[i], row(5)[i], row(6)[i]]).collect()

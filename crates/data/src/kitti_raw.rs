@@ -74,21 +74,19 @@ pub fn read_velodyne_bin(path: &Path) -> Result<VelodyneScan, DataError> {
     if bytes.len() % VELODYNE_RECORD != 0 {
         return Err(DataError::OddSizedScan {
             path: path.to_path_buf(),
+            what: "velodyne scan",
             len: bytes.len() as u64,
             record: VELODYNE_RECORD,
         });
     }
     let mut points = Vec::with_capacity(bytes.len() / VELODYNE_RECORD);
     let mut reflectance = Vec::with_capacity(bytes.len() / VELODYNE_RECORD);
-    for (index, record) in bytes.chunks_exact(VELODYNE_RECORD).enumerate() {
+    for record in bytes.chunks_exact(VELODYNE_RECORD) {
         let value = |k: usize| f32::from_le_bytes(record[4 * k..4 * k + 4].try_into().unwrap());
-        let p = [value(0), value(1), value(2)];
-        if !p.iter().all(|v| v.is_finite()) {
-            return Err(DataError::NonFinitePoint { path: path.to_path_buf(), index, value: p });
-        }
-        points.push(p);
+        points.push([value(0), value(1), value(2)]);
         reflectance.push(value(3));
     }
+    crate::process::check_cloud(path, &points)?;
     Ok(VelodyneScan { points, reflectance })
 }
 
@@ -157,7 +155,9 @@ pub fn voxel_down_sample(scan: &VelodyneScan, voxel_size: f64) -> VelodyneScan {
         // neighbouring voxels whose box is closer than that (exact 1-NN, no tree needed).
         let mut best = nearest_in(group, (usize::MAX, f32::INFINITY));
         let key = unpack(group[0].0);
-        let reach = ((best.1 as f64).sqrt() / voxel_size).ceil() as i64;
+        // The centroid lies in its voxel's box, so its nearest own point is within the box
+        // diagonal √3·s: two voxels each way suffice (and bound the search whatever the input).
+        let reach = (((best.1 as f64).sqrt() / voxel_size).ceil() as i64).min(2);
         for dx in -reach..=reach {
             for dy in -reach..=reach {
                 for dz in -reach..=reach {

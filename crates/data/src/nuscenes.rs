@@ -267,6 +267,13 @@ impl NuScenesDevkit {
             if !scenes.iter().any(|s| s.token == sample.scene_token) {
                 return Err(broken("sample", &sample.token, "scene_token", &sample.scene_token));
             }
+            // "" ends the chain; anything else must be a row (a dangling link would end a
+            // scene early without a word, or panic where the chain is walked)
+            for (field, link) in [("next", &sample.next), ("prev", &sample.prev)] {
+                if !link.is_empty() && !samples.contains_key(link) {
+                    return Err(broken("sample", &sample.token, field, link));
+                }
+            }
         }
         Ok(Self {
             root,
@@ -297,7 +304,10 @@ impl NuScenesDevkit {
             let mut token = scene.first_sample_token.clone();
             let mut index = 0;
             while !token.is_empty() && index <= scene.nbr_samples {
-                let sample = &self.samples[&token];
+                let sample = self.samples.get(&token).ok_or_else(|| DataError::Table {
+                    path: self.root.join(&self.version).join("sample.json"),
+                    reason: format!("no sample row {token} (scene {name:?})"),
+                })?;
                 let channels = self.keyframes.get(&token);
                 let lidar = channels.and_then(|c| c.get("LIDAR_TOP"));
                 let camera = channels.and_then(|c| c.get("CAM_FRONT"));
@@ -543,31 +553,32 @@ impl NuScenesDevkit {
 
 /// Reads a nuScenes `.pcd.bin` (5 float32 a point: x, y, z, intensity, ring index).
 pub fn read_pcd_bin(path: &Path) -> Result<VelodyneScan, DataError> {
+    // nuScenes' own words: keyframes live under samples/, the frames between them under sweeps/
+    let what = if path.components().any(|c| c.as_os_str() == "sweeps") {
+        "LIDAR_TOP sweep"
+    } else {
+        "LIDAR_TOP keyframe"
+    };
     if !path.is_file() {
-        return Err(DataError::MissingFile {
-            path: path.to_path_buf(),
-            what: "LiDAR sweep".into(),
-        });
+        return Err(DataError::MissingFile { path: path.to_path_buf(), what: what.into() });
     }
     let bytes = std::fs::read(path).map_err(|e| DataError::io(path, e))?;
     let record = 4 * PCD_BIN_VALUES;
     if bytes.len() % record != 0 {
         return Err(DataError::OddSizedScan {
             path: path.to_path_buf(),
+            what,
             len: bytes.len() as u64,
             record,
         });
     }
     let mut scan = VelodyneScan { points: Vec::new(), reflectance: Vec::new() };
-    for (index, chunk) in bytes.chunks_exact(record).enumerate() {
+    for chunk in bytes.chunks_exact(record) {
         let value = |k: usize| f32::from_le_bytes(chunk[4 * k..4 * k + 4].try_into().unwrap());
-        let p = [value(0), value(1), value(2)];
-        if !p.iter().all(|v| v.is_finite()) {
-            return Err(DataError::NonFinitePoint { path: path.to_path_buf(), index, value: p });
-        }
-        scan.points.push(p);
+        scan.points.push([value(0), value(1), value(2)]);
         scan.reflectance.push(value(3));
     }
+    crate::process::check_cloud(path, &scan.points)?;
     Ok(scan)
 }
 
@@ -589,6 +600,15 @@ mod tests {
         std::fs::write(&path, [0u8; 24]).unwrap();
         let message = read_pcd_bin(&path).unwrap_err().to_string();
         assert!(message.contains("a.pcd.bin") && message.contains("multiple of 20"), "{message}");
+        // nuScenes' words, not KITTI's
+        assert!(
+            message.contains("LIDAR_TOP keyframe") && !message.contains("velodyne"),
+            "{message}"
+        );
+        let sweeps = dir.join("sweeps");
+        std::fs::create_dir_all(&sweeps).unwrap();
+        let message = read_pcd_bin(&sweeps.join("b.pcd.bin")).unwrap_err().to_string();
+        assert!(message.contains("missing LIDAR_TOP sweep"), "{message}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -5,7 +5,7 @@
 //! Numerics follow the reference: geometry in float64 from float32 inputs, the intrinsics chain
 //! in float32, rounding half to even.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use cfi2p_geometry::camera::scaled_size;
 use cfi2p_geometry::frames::{Camera, Lidar};
@@ -259,6 +259,42 @@ pub fn process_frame(
     process_frame_traced(frame, config, mode, draws).map(|(sample, _)| sample)
 }
 
+/// The largest coordinate magnitude a cloud may have, metres: LiDARs see ≤ 250 m, and a KITTI
+/// or nuScenes map fragment stays well within this; beyond it the voxel keys of the raw
+/// pipeline would saturate.
+pub const MAX_COORDINATE_M: f32 = 1000.0;
+
+/// Checks that every point is finite and within [`MAX_COORDINATE_M`] on each axis; the error
+/// names `path` and the first bad point.
+pub fn check_cloud(path: &Path, points: &[[f32; 3]]) -> Result<(), DataError> {
+    for (index, p) in points.iter().enumerate() {
+        if !p.iter().all(|v| v.is_finite()) {
+            return Err(DataError::NonFinitePoint { path: path.to_path_buf(), index, value: *p });
+        }
+        if p.iter().any(|v| v.abs() > MAX_COORDINATE_M) {
+            return Err(DataError::PointOutOfRange {
+                path: path.to_path_buf(),
+                index,
+                value: *p,
+                limit_m: MAX_COORDINATE_M,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// How many distinct points `points` has, counting no further than `enough`.
+fn distinct_points(points: &[[f32; 3]], enough: usize) -> usize {
+    let mut seen = std::collections::HashSet::with_capacity(enough.min(points.len()));
+    for p in points {
+        seen.insert(p.map(f32::to_bits));
+        if seen.len() >= enough {
+            break;
+        }
+    }
+    seen.len()
+}
+
 /// [`process_frame`], also returning the intermediate values.
 pub fn process_frame_traced(
     frame: &CameraFrame,
@@ -273,10 +309,17 @@ pub fn process_frame_traced(
             what: "empty cloud".into(),
         });
     }
-    if let Some((index, p)) =
-        frame.points.iter().enumerate().find(|(_, p)| !p.iter().all(|v| v.is_finite()))
-    {
-        return Err(DataError::NonFinitePoint { path: frame.cloud_path.clone(), index, value: *p });
+    check_cloud(&frame.cloud_path, &frame.points)?;
+    // FPS picks `num_nodes` nodes: with fewer distinct points, nodes repeat and own nothing
+    let distinct = distinct_points(&frame.points, config.num_nodes);
+    if distinct < config.num_nodes {
+        return Err(DataError::TooFewPoints {
+            path: frame.cloud_path.clone(),
+            what: format!(
+                "{distinct} distinct points; the processing needs at least num_nodes = {}",
+                config.num_nodes
+            ),
+        });
     }
 
     // 1. Resample to N points (step 4), then into the camera frame (step 2; per point, so the
@@ -317,6 +360,19 @@ pub fn process_frame_traced(
         crop_offset,
         config.grid_scale,
     );
+    let (cx, cy) = (intrinsics.cropped[(0, 2)], intrinsics.cropped[(1, 2)]);
+    let inside = |c: f32, side: usize| (0.0..side as f32).contains(&c);
+    if !inside(cx, config.crop_width) || !inside(cy, config.crop_height) {
+        return Err(DataError::ImageCalibrationMismatch {
+            path: frame.image_path.clone(),
+            width: frame.image.width,
+            height: frame.image.height,
+            cx,
+            cy,
+            crop_width: config.crop_width,
+            crop_height: config.crop_height,
+        });
+    }
 
     // 4. Colour jitter (step 8, train only).
     if mode == Mode::Train {

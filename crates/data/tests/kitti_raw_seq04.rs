@@ -172,3 +172,92 @@ fn optional_normals_point_up_on_the_road() {
             .all(|n| *n == [0.0; 3])
     );
 }
+
+/// A temporary folder removed when dropped.
+struct TempDir(std::path::PathBuf);
+
+impl TempDir {
+    fn new(name: &str) -> Self {
+        let dir = std::env::temp_dir().join(format!("cfi2p-{name}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        Self(dir)
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+fn write_f32_records(path: &std::path::Path, records: &[[f32; 4]]) {
+    let bytes: Vec<u8> = records.iter().flatten().flat_map(|v| v.to_le_bytes()).collect();
+    std::fs::write(path, bytes).unwrap();
+}
+
+#[test]
+fn a_float64_scan_is_an_out_of_range_error_not_a_hang() {
+    let Some(layout) = layout() else { return };
+    use cfi2p_data::kitti_raw::read_velodyne_bin;
+    // the numpy mistake: the real scan saved as float64 (32-byte records, read as two f32 ones)
+    let source = layout.scan_path(SEQUENCE, 0);
+    let values: Vec<f64> = std::fs::read(&source)
+        .unwrap()
+        .chunks_exact(4)
+        .map(|b| f64::from(f32::from_le_bytes(b.try_into().unwrap())))
+        .collect();
+    let tmp = TempDir::new("float64-bin");
+    let path = tmp.0.join("000000.bin");
+    std::fs::write(&path, values.iter().flat_map(|v| v.to_le_bytes()).collect::<Vec<u8>>())
+        .unwrap();
+    let error = read_velodyne_bin(&path).unwrap_err();
+    assert!(matches!(error, cfi2p_data::DataError::PointOutOfRange { .. }), "{error}");
+    let message = error.to_string();
+    assert!(message.contains("000000.bin") && message.contains("1000 m"), "{message}");
+}
+
+#[test]
+fn points_hundreds_of_kilometres_away_are_an_error_and_voxelling_stays_bounded() {
+    use cfi2p_data::kitti_raw::{VelodyneScan, read_velodyne_bin};
+    let tmp = TempDir::new("far-points");
+    let path = tmp.0.join("far.bin");
+    write_f32_records(&path, &[[250_000.0, 0.0, 0.0, 0.1], [300_000.0, 0.0, 0.0, 0.2]]);
+    let error = read_velodyne_bin(&path).unwrap_err();
+    assert!(matches!(error, cfi2p_data::DataError::PointOutOfRange { index: 0, .. }), "{error}");
+    // called directly on such a scan, the voxel grid saturates but the search is bounded
+    let scan = VelodyneScan {
+        points: vec![[250_000.0, 0.0, 0.0], [300_000.0, 0.0, 0.0]],
+        reflectance: vec![0.1, 0.2],
+    };
+    assert!(!voxel_down_sample(&scan, 1e-3).points.is_empty());
+}
+
+#[test]
+fn a_cloud_of_one_distinct_point_is_an_error() {
+    let Some(layout) = layout() else { return };
+    let splits = KittiSplits { test: vec![SEQUENCE], ..KittiSplits::default() };
+    let samples = splits.samples(Split::Test, |s| layout.num_frames(s)).unwrap();
+    let mut frame = layout.load(samples[0]).unwrap();
+    frame.points = vec![[5.0, 1.0, 0.5]];
+    let error =
+        process_frame(&frame, &ProcessingConfig::kitti(), Mode::Eval, &mut SeededDraws::new(0))
+            .unwrap_err();
+    let message = error.to_string();
+    assert!(message.contains("000000.bin") && message.contains("1 distinct points"), "{message}");
+}
+
+#[test]
+fn an_image_twice_the_calibrated_size_is_an_error() {
+    let Some(layout) = layout() else { return };
+    let splits = KittiSplits { test: vec![SEQUENCE], ..KittiSplits::default() };
+    let samples = splits.samples(Split::Test, |s| layout.num_frames(s)).unwrap();
+    let mut frame = layout.load(samples[0]).unwrap();
+    let (w, h) = (frame.image.width, frame.image.height);
+    frame.image = frame.image.resize_linear(2 * w, 2 * h);
+    let error =
+        process_frame(&frame, &ProcessingConfig::kitti(), Mode::Eval, &mut SeededDraws::new(0))
+            .unwrap_err();
+    assert!(matches!(error, cfi2p_data::DataError::ImageCalibrationMismatch { .. }), "{error}");
+    let message = error.to_string();
+    assert!(message.contains("000000.png") && message.contains("2452×740"), "{message}");
+}

@@ -255,3 +255,52 @@ fn keyframe_ranges_split_a_scene_by_time() {
     let empty = NuScenesSplits { train_keyframe_range: Some([3, 3]), ..splits };
     assert!(open(&empty, Split::Train).unwrap_err().to_string().contains("empty"));
 }
+
+/// A copy of the tables with one edit to `sample.json`, opened as a devkit.
+fn open_with_edited_samples(
+    name: &str,
+    edit: impl FnOnce(&mut Vec<serde_json::Value>),
+) -> Option<Result<NuScenesDevkit, DataError>> {
+    let shared_dir = cfi2p_testkit::shared_dir()?;
+    let source = shared_dir.join("data/nuscenes-mini/v1.0-mini");
+    let root = std::env::temp_dir().join(format!("cfi2p-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(root.join("v1.0-mini")).unwrap();
+    for entry in std::fs::read_dir(&source).unwrap() {
+        let entry = entry.unwrap();
+        std::fs::copy(entry.path(), root.join("v1.0-mini").join(entry.file_name())).unwrap();
+    }
+    let path = root.join("v1.0-mini/sample.json");
+    let mut rows: Vec<serde_json::Value> =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    edit(&mut rows);
+    std::fs::write(&path, serde_json::to_string(&rows).unwrap()).unwrap();
+    let opened = NuScenesDevkit::open(&root, "v1.0-mini");
+    std::fs::remove_dir_all(&root).unwrap();
+    Some(opened)
+}
+
+#[test]
+fn dangling_sample_next_and_prev_are_errors_naming_the_table_row_and_field() {
+    for field in ["next", "prev"] {
+        let mut edited_row = String::new();
+        let Some(opened) = open_with_edited_samples(&format!("dangling-{field}"), |rows| {
+            // a row in the middle of the chain: both links are set
+            let row = rows
+                .iter_mut()
+                .find(|r| r["next"] != "" && r["prev"] != "")
+                .expect("a row with both links");
+            edited_row = row["token"].as_str().unwrap().to_string();
+            row[field] = serde_json::Value::from("0123456789abcdef0123456789abcdef");
+        }) else {
+            return;
+        };
+        let message = opened.expect_err("a dangling link is an error").to_string();
+        assert!(
+            message.contains("sample.json")
+                && message.contains(&edited_row)
+                && message.contains(&format!("`{field}`"))
+                && message.contains("0123456789abcdef0123456789abcdef"),
+            "{message}"
+        );
+    }
+}

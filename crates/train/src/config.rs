@@ -64,6 +64,24 @@ pub struct ExperimentConfig {
     pub output: OutputConfig,
 }
 
+/// The top-level tables of an experiment config.
+const TABLES: [&str; 8] =
+    ["data", "model", "supervision", "optimizer", "schedule", "train", "evaluation", "output"];
+
+/// Names a misspelt top-level table before serde does: `[dta]` next to `[data.synthetic]`
+/// would otherwise surface as a missing `kind` of `[data]`.
+fn check_tables(text: &str) -> Result<(), String> {
+    // a file that is not TOML at all gets toml's own error from the full parse
+    let Ok(table) = text.parse::<toml::Table>() else { return Ok(()) };
+    match table.keys().find(|k| !TABLES.contains(&k.as_str())) {
+        Some(unknown) => Err(format!(
+            "unknown table or key `{unknown}` at the top level (expected one of: {})",
+            TABLES.join(", ")
+        )),
+        None => Ok(()),
+    }
+}
+
 /// A named model size.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -376,6 +394,7 @@ impl ExperimentConfig {
         let path = path.as_ref();
         let err = |message: String| ConfigError { path: path.to_path_buf(), message };
         let text = std::fs::read_to_string(path).map_err(|e| err(format!("cannot read: {e}")))?;
+        check_tables(&text).map_err(err)?;
         let mut config: ExperimentConfig = toml::from_str(&text).map_err(|e| err(e.to_string()))?;
         if let (Some(root), Some(dir)) = (&config.data.root, path.parent())
             && root.is_relative()
@@ -388,6 +407,7 @@ impl ExperimentConfig {
 
     /// Parses a config from text (relative roots stay as written).
     pub fn from_toml(text: &str) -> Result<Self, String> {
+        check_tables(text)?;
         let config: ExperimentConfig = toml::from_str(text).map_err(|e| e.to_string())?;
         config.validate()?;
         Ok(config)
@@ -505,6 +525,23 @@ mod tests {
         assert!(e.contains("model.overrides.coarse.image.patch"), "{e}");
         let e = ExperimentConfig::from_toml(&format!("{MINIMAL}[extra]\n")).unwrap_err();
         assert!(e.contains("extra"), "{e}");
+    }
+
+    #[test]
+    fn a_misspelt_table_is_named_with_the_file() {
+        // `[dta]` with the sub-tables still under `data`: serde alone says "missing field `kind`"
+        let text = "[dta]\nkind = \"synthetic\"\n[data.synthetic]\ntrain_scenes = 2\n\
+                    [model]\npreset = \"tiny\"\n";
+        let dir = std::env::temp_dir().join(format!("cfi2p-dta-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("typo.toml");
+        std::fs::write(&path, text).unwrap();
+        let message = ExperimentConfig::from_file(&path).unwrap_err().to_string();
+        std::fs::remove_dir_all(&dir).unwrap();
+        assert!(
+            message.contains("typo.toml") && message.contains("`dta`") && !message.contains("kind"),
+            "{message}"
+        );
     }
 
     #[test]

@@ -63,3 +63,35 @@ fn inspect_reports_bad_configs() {
     assert!(String::from_utf8_lossy(&output.stderr).contains("unknown split"));
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn a_missing_calib_file_is_the_last_line() {
+    let Some(shared) = cfi2p_testkit::shared_dir() else { return };
+    // a KITTI layout whose sequence 04 has everything but calib.txt (links to the shared data)
+    let dir = temp_dir("no-calib");
+    let seq = dir.join("sequences/04");
+    std::fs::create_dir_all(&seq).unwrap();
+    let source = shared.join("data/kitti-odometry");
+    for name in ["image_2", "image_3", "velodyne", "times.txt"] {
+        std::os::unix::fs::symlink(source.join("sequences/04").join(name), seq.join(name)).unwrap();
+    }
+    std::os::unix::fs::symlink(source.join("poses"), dir.join("poses")).unwrap();
+    let config = dir.join("kitti.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "[data]\nkind = \"kitti\"\nroot = {:?}\n[data.kitti]\ntrain = []\nval = []\ntest = [4]\n",
+            dir.display().to_string()
+        ),
+    )
+    .unwrap();
+    let output = Command::new(env!("CARGO_BIN_EXE_cfi2p-data"))
+        .args(["inspect", "--config", config.to_str().unwrap(), "--split", "test"])
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    let last = stderr.lines().last().unwrap_or_default();
+    assert!(last.contains("calib.txt"), "the last line names the cause:\n{stderr}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

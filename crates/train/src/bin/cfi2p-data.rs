@@ -56,18 +56,17 @@ fn run() -> Result<(), DataError> {
     );
     let mut chosen = None;
     for s in [Split::Train, Split::Val, Split::Test] {
-        match Dataset::open(&data, s) {
-            Ok((dataset, summary)) => {
-                println!("  {s:?}: {} samples ({summary})", dataset.len());
-                if s == split {
-                    chosen = Some(dataset);
-                }
-            }
+        let opened = Dataset::open(&data, s);
+        match &opened {
+            Ok((dataset, summary)) => println!("  {s:?}: {} samples ({summary})", dataset.len()),
             Err(error) => println!("  {s:?}: unavailable: {error}"),
         }
+        if s == split {
+            chosen = Some(opened);
+        }
     }
-    let dataset =
-        chosen.ok_or_else(|| DataError::Config(format!("split {split:?} cannot be opened")))?;
+    // the chosen split's own error is the last line, not a generic one
+    let (dataset, _) = chosen.expect("the loop visits every split")?;
     let sample = dataset.get(index, 0)?;
     print_sample(&sample, index, split);
     if let Some(path) = out {
