@@ -666,6 +666,23 @@ mod tests {
     use super::*;
 
     #[test]
+    fn an_unscreened_summary_does_not_claim_samples_were_kept() {
+        // what `inspect` prints without `--screen`: the listed count, not a kept one
+        let listed = DatasetSummary { kept: 40, ..DatasetSummary::default() };
+        let text = listed.to_string();
+        assert!(
+            text.contains("40 samples listed, not screened") && !text.contains("kept"),
+            "{text}"
+        );
+        let mut screened = DatasetSummary { screened: true, kept: 39, ..DatasetSummary::default() };
+        screened.rejected.insert("≤ 6000 points in the picture".into(), 1);
+        assert_eq!(
+            screened.to_string(),
+            "39 samples kept, 1 rejected (≤ 6000 points in the picture)"
+        );
+    }
+
+    #[test]
     fn seeds_are_stable_and_distinct() {
         assert_eq!(sample_seed(7, None, 3), sample_seed(7, None, 3));
         let seeds: std::collections::HashSet<u64> = (0..1000)
