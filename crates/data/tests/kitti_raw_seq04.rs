@@ -216,6 +216,10 @@ fn a_float64_scan_is_an_out_of_range_error_not_a_hang() {
     assert!(message.contains("000000.bin") && message.contains("1000 m"), "{message}");
 }
 
+/// A bound for a call that used to loop for hours: far above its real cost (milliseconds),
+/// far below a hang.
+const HANG_BOUND: std::time::Duration = std::time::Duration::from_secs(60);
+
 #[test]
 fn points_hundreds_of_kilometres_away_are_an_error_and_voxelling_stays_bounded() {
     use cfi2p_data::kitti_raw::{VelodyneScan, read_velodyne_bin};
@@ -224,12 +228,20 @@ fn points_hundreds_of_kilometres_away_are_an_error_and_voxelling_stays_bounded()
     write_f32_records(&path, &[[250_000.0, 0.0, 0.0, 0.1], [300_000.0, 0.0, 0.0, 0.2]]);
     let error = read_velodyne_bin(&path).unwrap_err();
     assert!(matches!(error, cfi2p_data::DataError::PointOutOfRange { index: 0, .. }), "{error}");
-    // called directly on such a scan, the voxel grid saturates but the search is bounded
-    let scan = VelodyneScan {
-        points: vec![[250_000.0, 0.0, 0.0], [300_000.0, 0.0, 0.0]],
-        reflectance: vec![0.1, 0.2],
-    };
-    assert!(!voxel_down_sample(&scan, 1e-3).points.is_empty());
+    // Called directly with 1 mm voxels, x indices saturate beyond 2^21 mm ≈ 2.1 km: the 100
+    // points at 2200, 2210, …, 3190 m share one voxel whose centroid (2695 m) is 5 m from its
+    // nearest point. Unbounded, that is a search reach of 5000 voxels: (2·5000 + 1)³ cells.
+    let mut points = vec![[0.0f32, 0.0, 0.0]];
+    points.extend((0..100).map(|i| [2200.0 + 10.0 * i as f32, 0.0, 0.0]));
+    let scan = VelodyneScan { reflectance: vec![0.5; points.len()], points };
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = tx.send(voxel_down_sample(&scan, 1e-3));
+    });
+    let voxelled = rx.recv_timeout(HANG_BOUND).expect("voxel_down_sample hangs");
+    assert_eq!(voxelled.points.len(), 2, "the origin's voxel and the saturated one");
+    assert_eq!(voxelled.points[0], [0.0, 0.0, 0.0]);
+    assert_eq!(voxelled.points[1], [2695.0, 0.0, 0.0]);
 }
 
 #[test]
@@ -259,5 +271,6 @@ fn an_image_twice_the_calibrated_size_is_an_error() {
             .unwrap_err();
     assert!(matches!(error, cfi2p_data::DataError::ImageCalibrationMismatch { .. }), "{error}");
     let message = error.to_string();
-    assert!(message.contains("000000.png") && message.contains("2452×740"), "{message}");
+    let size = format!("{}×{}", 2 * w, 2 * h);
+    assert!(message.contains("000000.png") && message.contains(&size), "{message}");
 }

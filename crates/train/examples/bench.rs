@@ -25,6 +25,7 @@ use cfi2p_model::fine::{
 use cfi2p_model::point::PointInput;
 use cfi2p_model::weights::{load_state_dict, num_parameters};
 use cfi2p_model::{Backend, StateDict, Tape};
+use cfi2p_testkit::model::node2proxy;
 
 fn peak_rss_mib() -> f64 {
     std::fs::read_to_string("/proc/self/status")
@@ -32,21 +33,6 @@ fn peak_rss_mib() -> f64 {
         .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).map(|l| l.to_string()))
         .and_then(|l| l.split_whitespace().nth(1).and_then(|v| v.parse::<f64>().ok()))
         .map_or(f64::NAN, |kb| kb / 1024.0)
-}
-
-/// The data crate's node → proxy map of a `[1, 3, M]` node tensor, as the batcher computes it.
-fn node_to_proxy(node: &Tensor<3>, num_proxy: usize) -> Tensor<2, Int> {
-    let [b, _, m] = node.dims();
-    let v = node.clone().into_data().convert::<f32>().try_to_vec::<f32>().expect("nodes");
-    let map: Vec<i32> = (0..b)
-        .flat_map(|bb| {
-            let at = |c: usize, j: usize| v[(bb * 3 + c) * m + j];
-            let nodes: Vec<[f32; 3]> = (0..m).map(|j| [at(0, j), at(1, j), at(2, j)]).collect();
-            cfi2p_data::sampling::node_to_proxy(&nodes, num_proxy)
-        })
-        .map(|j| j as i32)
-        .collect();
-    Tensor::from_data(TensorData::new(map, [b, m]), &node.device())
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -83,7 +69,7 @@ fn main() {
                 coarse: CoarseInput {
                     img: s.float::<3>("img", &device).unwrap().unsqueeze_dim(0),
                     pc: s.float::<2>("pc", &device).unwrap().unsqueeze_dim(0),
-                    node2proxy: node_to_proxy(&node, config.coarse.point.num_proxy),
+                    node2proxy: node2proxy(&node, config.coarse.point.num_proxy),
                     node,
                     pt2node: s.int::<1>("pt2node", &device).unwrap().unsqueeze_dim(0),
                 },
@@ -100,7 +86,7 @@ fn main() {
                 coarse: CoarseInput {
                     img: Tensor::<4>::random([1, 3, 160, 512], Distribution::Default, &device),
                     pc,
-                    node2proxy: node_to_proxy(&node, config.coarse.point.num_proxy),
+                    node2proxy: node2proxy(&node, config.coarse.point.num_proxy),
                     node,
                     pt2node: Tensor::from_data(TensorData::new(idx, [1, n]), &device),
                 },

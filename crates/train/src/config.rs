@@ -528,6 +528,18 @@ mod tests {
     }
 
     #[test]
+    fn the_table_list_is_the_config_s_own() {
+        // `TABLES` repeats the struct's field names: a field added there must be added here
+        let config = ExperimentConfig::from_toml(MINIMAL).unwrap();
+        let value = toml::Table::try_from(&config).unwrap();
+        let mut ours: Vec<&str> = value.keys().map(String::as_str).collect();
+        let mut listed = TABLES.to_vec();
+        ours.sort_unstable();
+        listed.sort_unstable();
+        assert_eq!(ours, listed);
+    }
+
+    #[test]
     fn a_misspelt_table_is_named_with_the_file() {
         // `[dta]` with the sub-tables still under `data`: serde alone says "missing field `kind`"
         let text = "[dta]\nkind = \"synthetic\"\n[data.synthetic]\ntrain_scenes = 2\n\

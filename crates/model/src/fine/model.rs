@@ -529,15 +529,14 @@ impl FineI2P {
     ) -> FineSampling {
         let [b, ni, np] = coarse_scores.dims();
         let (n, k) = (self.pt_sample_num, self.topk_proxy);
+        // predicted candidates select and rank by the same scores: one host copy serves both
         let (select, rank) = match candidates {
-            Candidates::Predicted => {
-                let host = host_floats(coarse_scores.clone());
-                (host.clone(), host)
-            }
+            Candidates::Predicted => (host_floats(coarse_scores.clone()), None),
             Candidates::GroundTruth { scores_gt, num_map } => {
-                (host_floats(scores_gt.clone()), host_floats(num_map.clone()))
+                (host_floats(scores_gt.clone()), Some(host_floats(num_map.clone())))
             }
         };
+        let rank = rank.as_deref().unwrap_or(&select);
         let pt2node = host_ints(input.coarse.pt2node.clone());
         let node2proxy = host_ints(input.coarse.node2proxy.clone());
         let num_pts = pt2node.len() / b;
@@ -570,7 +569,7 @@ impl FineI2P {
         // (h) choose k patches per candidate
         let mut rng = SplitMix64(replay.seed);
         let (mut top_patches, patch_valid) =
-            choose_patches(&rank, [ni, np], &b_idx, &n_idx, k, &mut rng);
+            choose_patches(rank, [ni, np], &b_idx, &n_idx, k, &mut rng);
         if let Some(given) = &replay.top_patches {
             assert_eq!(given.len(), l * k, "replayed patches: {} != L·k = {}", given.len(), l * k);
             top_patches = given.clone();
