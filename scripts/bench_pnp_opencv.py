@@ -1,15 +1,15 @@
 #!/usr/bin/env python3
 """OpenCV's solvePnPRansac on a pose-problem set (the format of shared/fixtures/pnp), for
 the side-by-side PnP benchmark in the README. Writes {"records": [...]} in the shape
-the `pnp` example (crates/geometry) reads with --baseline.
+`cfi2p-pnp` (crates/geometry) reads with --baseline.
 
     pip install opencv-python-headless numpy
     python3 scripts/bench_pnp_opencv.py --problems ../shared/fixtures/pnp --out /tmp/opencv.json
-    cargo run --release -p cfi2p-geometry --example pnp -- --problems ../shared/fixtures/pnp \
+    cargo run --release -p cfi2p-geometry --bin cfi2p-pnp -- --problems ../shared/fixtures/pnp \
         --out /tmp/ours.json --repeat 3 --baseline /tmp/opencv.json
 
 Timing is the minimum of --repeat solves, single-threaded (cv2.setNumThreads(1)), as
-the pnp example does. The call is the reference implementation's (spec §5 step 7).
+cfi2p-pnp does. The call is the reference implementation's (spec §5 step 7).
 """
 
 import argparse

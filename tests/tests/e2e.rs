@@ -27,7 +27,8 @@ fn tiny_config(tag: &str) -> (ExperimentConfig, PathBuf, PathBuf) {
     (config, file, out)
 }
 
-const QUIET: TrainOptions = TrainOptions { stop_after_step: None, quiet: true };
+const QUIET: TrainOptions =
+    TrainOptions { stop_after_step: None, quiet: true, nan_at_steps: Vec::new() };
 
 #[test]
 fn every_config_parses() {
@@ -104,7 +105,7 @@ fn a_resumed_run_gives_the_uninterrupted_losses() {
     let TrainedRun { config, file, coarse: a, .. } = trained_run();
     // the same run killed after step 3, then resumed: the next losses are the same
     let run_b = create_run(config, file).unwrap();
-    let stop = TrainOptions { stop_after_step: Some(3), quiet: true };
+    let stop = TrainOptions { stop_after_step: Some(3), ..QUIET };
     let b1 = train_coarse(&run_b, Backend::Flex, &stop).unwrap();
     assert_eq!(b1.steps_done, 3);
     let b2 = train_coarse(&run_b, Backend::Flex, &QUIET).unwrap();
@@ -206,7 +207,9 @@ fn register_reads_an_image_and_a_cloud_from_files() {
         &img_path,
         &bin_path,
         intrinsics,
-        None,
+        // the LiDAR frame is z-up: without the mounting as a prior no point is in front of
+        // the camera, which `register` refuses
+        Some(frame.sensor_to_camera),
         Some(frame.sensor_to_camera),
         &reg_dir,
     )
@@ -220,9 +223,9 @@ fn register_reads_an_image_and_a_cloud_from_files() {
     let overlay = image::open(reg_dir.join("overlay.png")).unwrap();
     assert_eq!((overlay.width(), overlay.height()), (2 * 256, 64));
     assert!(reg_dir.join("pose.json").is_file());
-    // the same cloud in Velodyne-like axes (x forward, z up) with the axis swap as the prior:
-    // the network sees the same numbers (a signed permutation is exact), so the pose is the
-    // first one composed with the prior
+    // the same cloud in other axes with the mounting ∘ axis swap as the prior: the network
+    // sees the same numbers (a signed permutation is exact), so the pose is the first one
+    // composed with the swap
     let swap = nalgebra::Matrix3::new(0.0, -1.0, 0.0, 0.0, 0.0, -1.0, 1.0, 0.0, 0.0);
     let swap: Rigid3<Lidar, Lidar> =
         Rigid3::new(nalgebra::Rotation3::from_matrix_unchecked(swap), nalgebra::Vector3::zeros());
@@ -234,7 +237,7 @@ fn register_reads_an_image_and_a_cloud_from_files() {
         .flat_map(f32::to_le_bytes)
         .collect();
     std::fs::write(&swapped_path, bytes).unwrap();
-    let prior: Rigid3<Lidar, Camera> = Rigid3::identity() * swap;
+    let prior: Rigid3<Lidar, Camera> = frame.sensor_to_camera * swap;
     let swapped = cfi2p_train::register::register(
         config,
         &fine.valid(),

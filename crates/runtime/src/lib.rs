@@ -1,12 +1,16 @@
 //! The process set-up of the cfi2p binaries, kept out of the libraries: linking this crate
 //! makes mimalloc the process's global allocator, and [`start`], called first in `main`, keeps
-//! freed pages mapped and makes the main thread a worker of rayon's pool.
+//! freed pages mapped and makes the main thread a worker of rayon's pool. [`main`] wraps a
+//! binary's body: [`start`], then the body, and any error or panic as one line on stderr.
 //!
 //! Only the crates that build binaries (the train crate, benchmarks) depend on it; the model
 //! and data libraries run on whatever allocator and pool their user sets up.
 
 pub mod alloc;
+pub mod cli;
 pub mod threads;
+
+pub use cli::{main, run};
 
 /// The one start-up call of every binary: [`alloc::keep_freed_pages`], then
 /// [`threads::main_thread_joins_pool`].

@@ -237,6 +237,10 @@ pub fn evaluate(
 ) -> Result<(EvalSummary, Vec<PairResult>)> {
     let device = options.backend.device()?;
     let model = load_fine(config, options.checkpoint.as_deref(), &device)?.valid();
+    // an output that cannot be written fails now, not after the whole evaluation (and after
+    // the checkpoint: the default output is inside it)
+    let out = &options.out_dir;
+    std::fs::create_dir_all(out).map_err(|e| TrainError::io(out, e))?;
     let split: Split = config.evaluation.split.into();
     let dataset = open_split(config, split)?;
     let n =
@@ -573,4 +577,27 @@ fn curves(dir: &Path, pairs: &[PairResult], th: &MetricThresholds) -> Result<()>
             color: 1,
         }],
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn an_unwritable_output_fails_before_the_evaluation() {
+        let file = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/test-tiny.toml");
+        let config = ExperimentConfig::from_file(&file).unwrap();
+        // a folder under a regular file cannot be created, even by root; with no pairs to
+        // evaluate, an evaluation that ran first would fail on those instead
+        let options = EvalOptions {
+            checkpoint: None,
+            out_dir: file.join("eval"),
+            pnp: None,
+            max_pairs: Some(0),
+            backend: Backend::Flex,
+            quiet: true,
+        };
+        let err = evaluate(&config, &options).unwrap_err().to_string();
+        assert!(err.contains("test-tiny.toml/eval") && err.contains("Not a directory"), "{err}");
+    }
 }

@@ -130,6 +130,16 @@ pub fn to_pytorch<M: ModuleSnapshot>(module: &M) -> Result<Vec<ExportTensor>> {
 
 /// Writes the tensors as a safetensors file (atomically).
 pub fn write_safetensors(tensors: &[ExportTensor], path: &Path) -> Result<()> {
+    // before serialising, and naming `path` (the atomic write would name its temporary file)
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty())
+        && !dir.is_dir()
+    {
+        return Err(TrainError::Other(format!(
+            "{}: cannot write: {} is not a folder",
+            path.display(),
+            dir.display()
+        )));
+    }
     let views: Vec<(String, TensorView<'_>)> = tensors
         .iter()
         .map(|t| {
@@ -192,6 +202,16 @@ mod tests {
         assert!(report.is_complete());
         assert_eq!(to_pytorch(&back).unwrap(), tensors, "export → import → export is the identity");
         std::fs::remove_file(&path).ok();
+    }
+
+    #[test]
+    fn an_output_in_a_missing_folder_names_the_output() {
+        let dir = std::env::temp_dir().join(format!("cfi2p-export-nodir-{}", std::process::id()));
+        let err = write_safetensors(&[], &dir.join("w.safetensors")).unwrap_err().to_string();
+        assert!(
+            err.contains("w.safetensors: cannot write") && err.contains("not a folder"),
+            "{err}"
+        );
     }
 
     #[test]

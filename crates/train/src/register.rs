@@ -3,7 +3,7 @@
 //! camera. With a ground-truth pose the errors are reported and the correspondences coloured
 //! (green within [`OVERLAY_INLIER_PX`] of the GT projection, red beyond).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
 use cfi2p_data::kitti_raw::read_velodyne_bin;
@@ -25,6 +25,9 @@ use crate::trainer::batcher;
 /// A correspondence is drawn green when its predicted pixel lies within this distance of the
 /// GT projection (pixels at 1/4 scale; the largest τ_d of the paper's Table 1).
 pub const OVERLAY_INLIER_PX: f32 = 3.0;
+
+/// The fewest cloud points in the picture a pose can be solved from (PnP's minimum).
+pub const MIN_IN_PICTURE: usize = 4;
 
 /// The pose file.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -96,6 +99,7 @@ pub fn register(
     gt: Option<Rigid3<Lidar, Camera>>,
     out_dir: &Path,
 ) -> Result<RegistrationResult> {
+    let prior_given = if prior.is_some() { "with the prior pose" } else { "without a prior pose" };
     let prior = prior.unwrap_or_else(Rigid3::identity);
     let t0 = Instant::now();
     let rgb = RgbImage::load(image).map_err(TrainError::Data)?;
@@ -121,6 +125,17 @@ pub fn register(
     let sample =
         process_frame(&frame, &processing, Mode::Eval, &mut SeededDraws::new(config.data.seed))
             .map_err(TrainError::Data)?;
+    // with fewer, PnP cannot run; say so before the network, naming the inputs
+    if sample.num_in_picture() < MIN_IN_PICTURE {
+        return Err(TrainError::Other(format!(
+            "{}: {} of its {} sampled points project into {} (in front of the camera, inside the \
+             crop) {prior_given}; registration needs at least {MIN_IN_PICTURE}",
+            cloud.display(),
+            sample.num_in_picture(),
+            sample.num_points(),
+            image.display()
+        )));
+    }
     let device = model.bin_score.val().device();
     let batch = batcher(config)?.try_batch(vec![sample.clone()], &device)?;
     let data_ms = t0.elapsed().as_secs_f64() * 1e3;
@@ -225,35 +240,122 @@ fn overlay(
     std::fs::rename(&tmp, path).map_err(|e| TrainError::io(path, e))
 }
 
-/// Parses `fx,fy,cx,cy`.
+/// Parses `fx,fy,cx,cy` (pixels): four finite numbers, the focal lengths positive.
 pub fn parse_intrinsics(text: &str) -> std::result::Result<[f64; 4], String> {
-    let v: Vec<f64> = text
-        .split(',')
-        .map(|s| s.trim().parse::<f64>())
-        .collect::<std::result::Result<_, _>>()
-        .map_err(|e| format!("intrinsics `{text}`: {e}"))?;
-    <[f64; 4]>::try_from(v)
-        .map_err(|v| format!("intrinsics: expected fx,fy,cx,cy, got {} numbers", v.len()))
+    const NAMES: [&str; 4] = ["fx", "fy", "cx", "cy"];
+    if text.trim().is_empty() {
+        return Err("empty; expected 4 numbers fx,fy,cx,cy".into());
+    }
+    let parts: Vec<&str> = text.split(',').map(str::trim).collect();
+    if parts.len() != 4 {
+        return Err(format!("expected 4 numbers fx,fy,cx,cy, got {}", parts.len()));
+    }
+    let mut values = [0.0; 4];
+    for ((value, part), name) in values.iter_mut().zip(&parts).zip(NAMES) {
+        *value = part.parse::<f64>().map_err(|_| format!("{name} = `{part}` is not a number"))?;
+        // Rust parses `nan` and `inf`: a camera has neither
+        if !value.is_finite() {
+            return Err(format!("{name} = {part} is not finite"));
+        }
+    }
+    for (value, name) in values.iter().zip(NAMES).take(2) {
+        if !(*value > 0.0) {
+            return Err(format!("{name} = {value} must be positive"));
+        }
+    }
+    Ok(values)
 }
 
-/// Reads a ground-truth pose: 12 numbers (a 3×4 `[R | t]`, row-major, KITTI style) or 16
-/// (a 4×4), separated by spaces, commas or newlines.
-pub fn read_pose(path: &PathBuf) -> Result<Rigid3<Lidar, Camera>> {
+/// Reads a cloud → camera pose: 12 numbers (a 3×4 `[R | t]`, row-major, KITTI style) or 16
+/// (a 4×4 with the last row `0 0 0 1`), separated by spaces, commas or newlines. Every error
+/// names `path`.
+pub fn read_pose(path: &Path) -> Result<Rigid3<Lidar, Camera>> {
+    let bad = |what: String| TrainError::Other(format!("{}: {what}", path.display()));
     let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
-    let v: Vec<f64> = text
-        .split(|c: char| c.is_whitespace() || c == ',')
-        .filter(|s| !s.is_empty())
-        .map(|s| s.parse::<f64>())
-        .collect::<std::result::Result<_, _>>()
-        .map_err(|e| TrainError::Other(format!("{}: {e}", path.display())))?;
-    let rows: [f64; 12] = match v.len() {
-        12 | 16 => std::array::from_fn(|i| v[i]),
-        n => {
-            return Err(TrainError::Other(format!(
-                "{}: {n} numbers, expected 12 (3×4) or 16 (4×4)",
-                path.display()
-            )));
+    let words: Vec<&str> =
+        text.split(|c: char| c.is_whitespace() || c == ',').filter(|s| !s.is_empty()).collect();
+    let mut v = Vec::with_capacity(words.len());
+    for (i, word) in words.iter().enumerate() {
+        let value = word
+            .parse::<f64>()
+            .map_err(|_| bad(format!("number {} `{word}` is not a number", i + 1)))?;
+        if !value.is_finite() {
+            return Err(bad(format!("number {} is {word}, not finite", i + 1)));
         }
+        v.push(value);
+    }
+    let pose = match v.len() {
+        12 => Rigid3::from_rows_3x4(&std::array::from_fn(|i| v[i])),
+        16 => Rigid3::from_matrix4(&nalgebra::Matrix4::from_row_slice(&v)),
+        n => return Err(bad(format!("{n} numbers, expected 12 (3×4) or 16 (4×4)"))),
     };
-    Rigid3::from_rows_3x4(&rows).map_err(|e| TrainError::Other(format!("{}: {e}", path.display())))
+    // the geometry error ends with the matrix over several lines; the file has the numbers
+    pose.map_err(|e| {
+        bad(e
+            .to_string()
+            .lines()
+            .next()
+            .unwrap_or_default()
+            .trim_end_matches([':', ' '])
+            .to_string())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn intrinsics_are_four_finite_numbers_with_positive_focal_lengths() {
+        assert_eq!(parse_intrinsics("707.1, 707.1,601.9 ,183.1"), Ok([707.1, 707.1, 601.9, 183.1]));
+        for (text, reason) in [
+            ("1,2,3", "expected 4 numbers fx,fy,cx,cy, got 3"),
+            ("1,2,3,4,5", "got 5"),
+            ("1,2,3,4,", "cy"),
+            ("", "empty"),
+            ("nan,1,2,3", "fx = nan is not finite"),
+            ("1,inf,2,3", "fy = inf is not finite"),
+            ("1,1,2,-infinity", "cy = -infinity is not finite"),
+            ("1,1,x,3", "cx = `x` is not a number"),
+            ("0,1,2,3", "fx = 0 must be positive"),
+            ("1,-2,2,3", "fy = -2 must be positive"),
+        ] {
+            let err = parse_intrinsics(text).unwrap_err();
+            assert!(err.contains(reason), "{text:?}: {err}");
+        }
+    }
+
+    #[test]
+    fn a_pose_file_is_12_or_16_numbers_of_a_rigid_transform() {
+        let dir = std::env::temp_dir().join(format!("cfi2p-read-pose-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let write = |name: &str, text: &str| {
+            let path = dir.join(name);
+            std::fs::write(&path, text).unwrap();
+            path
+        };
+        let rows = "1 0 0 0.5\n0 1 0 -1\n0 0 1 2\n";
+        let pose = read_pose(&write("ok12.txt", rows)).unwrap();
+        assert_eq!(pose.to_matrix4()[(1, 3)], -1.0);
+        let pose = read_pose(&write("ok16.txt", &format!("{rows}0 0 0 1"))).unwrap();
+        assert_eq!(pose.to_matrix4()[(2, 3)], 2.0);
+        let eleven = "1 0 0 0.5 0 1 0 -1 0 0 1";
+        for (name, text, reason) in [
+            ("eleven.txt", eleven, "11 numbers, expected 12 (3×4) or 16 (4×4)"),
+            ("thirteen.txt", &format!("{rows} 7") as &str, "13 numbers"),
+            ("nan.txt", "1 0 0 0.5 0 1 0 NaN 0 0 1 2", "number 8 is NaN, not finite"),
+            ("word.txt", "1 0 0 0.5 0 1 0 x 0 0 1 2", "number 8 `x` is not a number"),
+            ("scaled.txt", "2 0 0 0 0 1 0 0 0 0 1 0", "not orthonormal"),
+            ("mirror.txt", "-1 0 0 0 0 1 0 0 0 0 1 0", "reflection"),
+            ("bottom.txt", &format!("{rows}0 0 1 1") as &str, "bottom row"),
+        ] {
+            let path = write(name, text);
+            let err = read_pose(&path).unwrap_err().to_string();
+            assert!(err.contains(reason) && err.contains(name), "{name}: {err}");
+            assert!(!err.contains('\n'), "{name}: one line: {err}");
+        }
+        let err = read_pose(&dir.join("missing.txt")).unwrap_err().to_string();
+        assert!(err.contains("missing.txt"), "{err}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
 }

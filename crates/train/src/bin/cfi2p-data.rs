@@ -2,6 +2,7 @@
 //! the dataset summary and one processed sample, with an overlay of its projected points.
 
 use std::path::PathBuf;
+use std::process::ExitCode;
 
 use cfi2p_data::config::DataConfig;
 use cfi2p_data::dataset::Dataset;
@@ -37,11 +38,9 @@ enum Command {
     },
 }
 
-fn main() {
-    if let Err(error) = run() {
-        eprintln!("Error: {error}");
-        std::process::exit(1);
-    }
+fn main() -> ExitCode {
+    // no `cfi2p_runtime::start`: inspection keeps the default allocator settings and pool
+    cfi2p_runtime::run(|| Ok(run()?))
 }
 
 fn run() -> Result<(), DataError> {

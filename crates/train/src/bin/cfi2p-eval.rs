@@ -2,8 +2,9 @@
 //! tables on the deterministic test split, `summary.json`, `pairs.csv` and curve PNGs.
 
 use std::path::PathBuf;
+use std::process::ExitCode;
 
-use anyhow::{Context, bail};
+use anyhow::bail;
 use cfi2p_geometry::pnp::PnpMethod;
 use cfi2p_model::Backend;
 use cfi2p_train::ExperimentConfig;
@@ -37,8 +38,11 @@ struct Args {
     backend: Backend,
 }
 
-fn main() -> anyhow::Result<()> {
-    cfi2p_runtime::start().context("building the CPU thread pool")?;
+fn main() -> ExitCode {
+    cfi2p_runtime::main(run)
+}
+
+fn run() -> anyhow::Result<()> {
     let args = Args::parse();
     let config = ExperimentConfig::from_file(&args.config)?;
     let out = match (&args.out, &args.checkpoint) {

@@ -3,8 +3,9 @@
 //! checkpoint into ours, with a report of the key mapping.
 
 use std::path::PathBuf;
+use std::process::ExitCode;
 
-use anyhow::{Context, bail};
+use anyhow::bail;
 use cfi2p_model::Backend;
 use cfi2p_model::fine::FineI2PConfig;
 use cfi2p_train::ExperimentConfig;
@@ -36,18 +37,21 @@ struct Args {
     allow_partial: bool,
 }
 
-fn main() -> anyhow::Result<()> {
-    cfi2p_runtime::start().context("building the CPU thread pool")?;
+fn main() -> ExitCode {
+    cfi2p_runtime::main(run)
+}
+
+fn run() -> anyhow::Result<()> {
     let args = Args::parse();
     let device = Backend::Flex.device()?;
     match (&args.checkpoint, &args.import) {
         (Some(ckpt), None) => {
             let dir = checkpoint::resolve(ckpt)?;
+            // a coarse checkpoint is named as such by the config check
             let (model, _) =
                 checkpoint::load_model(&dir, None::<&FineI2PConfig>, |c: &FineI2PConfig| {
                     c.init(&device)
-                })
-                .with_context(|| format!("{} must be a fine checkpoint", dir.display()))?;
+                })?;
             let tensors = to_pytorch(&model)?;
             write_safetensors(&tensors, &args.out)?;
             let numbers: usize = tensors.iter().map(|t| t.shape.iter().product::<usize>()).sum();

@@ -3,11 +3,13 @@
 //! overlay PNG (cloud projected with the estimate | correspondences, green/red against the GT).
 
 use std::path::PathBuf;
+use std::process::ExitCode;
 
 use anyhow::Context;
 use burn::module::Module;
 use cfi2p_model::Backend;
 use cfi2p_train::ExperimentConfig;
+use cfi2p_train::checkpoint;
 use cfi2p_train::eval::load_fine;
 use cfi2p_train::register::{parse_intrinsics, read_pose, register};
 use cfi2p_train::trainer::RUN_CONFIG;
@@ -27,7 +29,7 @@ struct Args {
     #[arg(long)]
     cloud: PathBuf,
     /// Intrinsics of the image: `fx,fy,cx,cy` (pixels).
-    #[arg(long, value_parser = parse_intrinsics)]
+    #[arg(long, value_name = "FX,FY,CX,CY", value_parser = parse_intrinsics)]
     intrinsics: [f64; 4],
     /// Ground-truth cloud → camera pose: 12 (3×4) or 16 (4×4) numbers.
     #[arg(long)]
@@ -48,9 +50,16 @@ struct Args {
     backend: Backend,
 }
 
-fn main() -> anyhow::Result<()> {
-    cfi2p_runtime::start().context("building the CPU thread pool")?;
+fn main() -> ExitCode {
+    cfi2p_runtime::main(run)
+}
+
+fn run() -> anyhow::Result<()> {
     let args = Args::parse();
+    // the cheap checks first, and the checkpoint before the config found next to it
+    let checkpoint = checkpoint::resolve(&args.checkpoint)?;
+    let gt = args.gt_pose.as_deref().map(read_pose).transpose().context("--gt-pose")?;
+    let prior = args.prior_pose.as_deref().map(read_pose).transpose().context("--prior-pose")?;
     let config_path = match &args.config {
         Some(p) => p.clone(),
         None => args
@@ -64,9 +73,7 @@ fn main() -> anyhow::Result<()> {
     };
     let config = ExperimentConfig::from_file(&config_path)?;
     let device = args.backend.device()?;
-    let model = load_fine(&config, Some(&args.checkpoint), &device)?.valid();
-    let gt = args.gt_pose.as_ref().map(read_pose).transpose()?;
-    let prior = args.prior_pose.as_ref().map(read_pose).transpose()?;
+    let model = load_fine(&config, Some(&checkpoint), &device)?.valid();
     let (image, cloud) = (&args.image, &args.cloud);
     let r = register(&config, &model, image, cloud, args.intrinsics, prior, gt, &args.out)?;
     println!("{}", serde_json::to_string_pretty(&r)?);

@@ -1,6 +1,7 @@
 //! `cfi2p-train --config FILE [--stage coarse|fine|all] [--resume RUN_DIR] [--backend …]`.
 
 use std::path::PathBuf;
+use std::process::ExitCode;
 
 use anyhow::{Context, bail};
 use cfi2p_model::Backend;
@@ -34,8 +35,11 @@ struct Args {
     backend: Backend,
 }
 
-fn main() -> anyhow::Result<()> {
-    cfi2p_runtime::start().context("building the CPU thread pool")?;
+fn main() -> ExitCode {
+    cfi2p_runtime::main(run)
+}
+
+fn run() -> anyhow::Result<()> {
     let args = Args::parse();
     let run = match (&args.resume, &args.config) {
         (Some(dir), _) => {

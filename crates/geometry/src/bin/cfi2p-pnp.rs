@@ -1,9 +1,15 @@
-//! The `pnp` example (`cargo run --release -p cfi2p-geometry --example pnp -- …`): solves every problem of a pose-problem set (the format of
-//! `shared/fixtures/pnp`), writes the records, and prints a table per (camera, outlier ratio).
-//! It is also the PnP benchmark: `--repeat N` keeps the fastest of N solves of each problem
-//! (single-threaded, like the OpenCV oracle's minimum of 3).
+//! `cfi2p-pnp --problems DIR --out FILE [--method default|epnp5] [--repeat N] [--baseline FILE]`
+//! (`cargo run --release -p cfi2p-geometry --bin cfi2p-pnp -- …`): solves every problem of a
+//! pose-problem set (the format of `shared/fixtures/pnp`), writes the records, and prints a
+//! table per (camera, outlier ratio). It is also the PnP benchmark: `--repeat N` keeps the
+//! fastest of N solves of each problem (single-threaded, like the OpenCV oracle's minimum of 3).
+//!
+//! An error is one line on stderr and exit code 1, as in the other cfi2p binaries (their
+//! runner lives in `cfi2p-runtime`, which would bring mimalloc and rayon into this crate, so
+//! a small copy of it is at the end of this file).
 
 use std::path::PathBuf;
+use std::process::ExitCode;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
@@ -39,12 +45,49 @@ struct Args {
     baseline_method: String,
 }
 
-fn main() -> Result<()> {
+/// The fewest correspondences a pose can be solved from.
+const MIN_CORRESPONDENCES: usize = 4;
+
+fn main() -> ExitCode {
+    one_line_panics();
+    match run() {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(error) => {
+            eprintln!("error: {}", one_line(&error));
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run() -> Result<()> {
     let args = Args::parse();
     if args.repeat == 0 {
         bail!("--repeat must be at least 1");
     }
+    if !args.problems.is_dir() {
+        let what = if args.problems.exists() { "not a folder" } else { "no such folder" };
+        bail!("--problems {}: {what}", args.problems.display());
+    }
+    // before the solves, whose failures print a line each
+    if let Some(dir) = args.out.parent().filter(|d| !d.as_os_str().is_empty())
+        && !dir.is_dir()
+    {
+        bail!("--out {}: {} is not a folder", args.out.display(), dir.display());
+    }
     let problems = load_problem_set(&args.problems)?;
+    if problems.is_empty() {
+        bail!("{}: no problems", args.problems.join("problems.json").display());
+    }
+    // the format allows any `n`; a set meant as a benchmark with unsolvable problems is a
+    // mistake in the set, not a failed solve to count
+    if let Some(p) = problems.iter().find(|p| p.world.len() < MIN_CORRESPONDENCES) {
+        bail!(
+            "{}: problem {}: {} correspondences, a pose needs at least {MIN_CORRESPONDENCES}",
+            args.problems.join("problems.json").display(),
+            p.id,
+            p.world.len()
+        );
+    }
     let params = RansacParams { method: args.method, seed: args.seed, ..RansacParams::default() };
     let mut records = Vec::with_capacity(problems.len());
     for problem in &problems {
@@ -150,4 +193,43 @@ fn print_table(name: &str, ours: &[GroupSummary], baseline: Option<(&str, &[Grou
         }
         println!();
     }
+}
+
+/// The error and its causes on one line, `a: b: c`, a cause not repeated when its parent's
+/// text already holds it (`cfi2p_runtime::cli::one_line`).
+fn one_line(error: &anyhow::Error) -> String {
+    let mut line = String::new();
+    for cause in error.chain() {
+        let text = cause.to_string().lines().map(str::trim).collect::<Vec<_>>().join("; ");
+        if text.is_empty() || line.contains(&text) {
+            continue;
+        }
+        if !line.is_empty() {
+            line.push_str(": ");
+        }
+        line.push_str(&text);
+    }
+    line
+}
+
+/// A panic as one line, `error: internal error: <message> (at <file>:<line>)`;
+/// `RUST_BACKTRACE=full` keeps Rust's own hook.
+fn one_line_panics() {
+    if std::env::var_os("RUST_BACKTRACE").is_some_and(|v| v == "full") {
+        return;
+    }
+    std::panic::set_hook(Box::new(|info| {
+        let payload = info.payload();
+        let message = payload
+            .downcast_ref::<&str>()
+            .map(|s| (*s).to_string())
+            .or_else(|| payload.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "panic".into());
+        let at = info.location().map(|l| format!(" (at {}:{})", l.file(), l.line()));
+        eprintln!(
+            "error: internal error: {}{}",
+            message.replace('\n', "; "),
+            at.unwrap_or_default()
+        );
+    }));
 }
