@@ -11,6 +11,29 @@ use cfi2p_model::fine::{FineI2PConfig, FineInput};
 
 use crate::parity_dir;
 
+/// Every float tensor of a module (parameters and BatchNorm statistics) by its dotted path,
+/// as bits: two modules are equal bit for bit iff these are. (Parameter ids are left out: a
+/// loaded module draws fresh ids for its running statistics.)
+pub fn float_bits<M: Module>(module: &M) -> Vec<(String, Vec<u32>)> {
+    use burn::module::{ModuleVisitor, Param};
+    struct Collect(Vec<String>, Vec<(String, Vec<u32>)>);
+    impl ModuleVisitor for Collect {
+        fn enter_module(&mut self, name: &str, _container_type: &str) {
+            self.0.push(name.to_string());
+        }
+        fn exit_module(&mut self, _name: &str, _container_type: &str) {
+            self.0.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let values = param.val().into_data().convert::<f32>().try_to_vec::<f32>().unwrap();
+            self.1.push((self.0.join("."), values.iter().map(|v| v.to_bits()).collect()));
+        }
+    }
+    let mut collect = Collect(Vec::new(), Vec::new());
+    module.visit(&mut collect);
+    collect.1
+}
+
 /// Reads one parity file, or `None` when the folder is missing.
 pub fn parity_file(name: &str) -> Option<StateDict> {
     let path = parity_dir()?.join(name);

@@ -51,6 +51,9 @@ pub struct LoopState {
     /// checkpoints; the fine stage continues the coarse stage's count).
     #[serde(default)]
     pub elapsed_s: f64,
+    /// Non-finite steps skipped since the last finite one.
+    #[serde(default)]
+    pub nonfinite_in_a_row: usize,
 }
 
 /// A pointer file's content.
@@ -107,15 +110,13 @@ pub fn save<M: Module, C: Config>(
         if tmp.exists() {
             fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
         }
-        save_checkpoint(model, config, &tmp)
-            .map_err(|e| TrainError::checkpoint(&tmp, e.to_string()))?;
-        let optim_path = tmp.join(OPTIM_FILE);
-        optim.save(&optim_path).map_err(|e| TrainError::checkpoint(&optim_path, e.to_string()))?;
-        let state_json = serde_json::to_vec_pretty(state).expect("state serialises");
-        fs::write(tmp.join(STATE_FILE), state_json).map_err(io(&tmp))?;
-        for file in [CONFIG_FILE, WEIGHTS_FILE, OPTIM_FILE, STATE_FILE] {
-            sync_file(&tmp.join(file))?;
+        let written = write_folder(&tmp, model, config, optim, state);
+        if written.is_err() {
+            // a full disk: free what the partial folder holds; the pointers still name the
+            // previous checkpoint
+            let _ = fs::remove_dir_all(&tmp);
         }
+        written?;
         if dest.exists() {
             // an incomplete folder of the same step (no state file): replace it
             fs::remove_dir_all(&dest).map_err(io(&dest))?;
@@ -129,6 +130,26 @@ pub fn save<M: Module, C: Config>(
     }
     collect_garbage(stage_dir)?;
     Ok(dest)
+}
+
+/// Writes and syncs the four files of a checkpoint into `tmp`.
+fn write_folder<M: Module, C: Config>(
+    tmp: &Path,
+    model: &M,
+    config: &C,
+    optim: &burn::optim::ModuleOptimizer,
+    state: &LoopState,
+) -> Result<()> {
+    save_checkpoint(model, config, tmp).map_err(|e| TrainError::checkpoint(tmp, e.to_string()))?;
+    let optim_path = tmp.join(OPTIM_FILE);
+    optim.save(&optim_path).map_err(|e| TrainError::checkpoint(&optim_path, e.to_string()))?;
+    let state_json = serde_json::to_vec_pretty(state).expect("state serialises");
+    let state_path = tmp.join(STATE_FILE);
+    fs::write(&state_path, state_json).map_err(io(&state_path))?;
+    for file in [CONFIG_FILE, WEIGHTS_FILE, OPTIM_FILE, STATE_FILE] {
+        sync_file(&tmp.join(file))?;
+    }
+    Ok(())
 }
 
 /// Removes checkpoint folders no pointer names, and stale temporary folders.
@@ -159,6 +180,10 @@ pub fn read_pointer(path: &Path) -> Result<Pointer> {
 /// Resolves what a user names as a checkpoint: a checkpoint folder, a stage folder (its
 /// `best.json`, else `last.json`), or a run folder (`fine/`, else `coarse/`).
 pub fn resolve(path: &Path) -> Result<PathBuf> {
+    if !path.is_dir() {
+        let what = if path.exists() { "not a folder" } else { "no such folder" };
+        return Err(TrainError::checkpoint(path, what));
+    }
     if path.join(WEIGHTS_FILE).is_file() {
         return Ok(path.to_path_buf());
     }
@@ -207,7 +232,30 @@ pub fn load_model<M: Module, C: Config + PartialEqJson>(
             format!("architecture differs from the config: {diff}"),
         ));
     }
-    load_checkpoint(dir, init).map_err(|e| TrainError::checkpoint(dir, e.to_string()))
+    load_checkpoint(dir, init)
+        .map_err(|e| TrainError::checkpoint(dir, abbreviate_lists(&e.to_string(), 3)))
+}
+
+/// `message` with every `[a, b, …]` list of more than `keep + 1` items cut to its first `keep`
+/// and a count: Burn lists every missing tensor of a foreign weights file, hundreds of names.
+fn abbreviate_lists(message: &str, keep: usize) -> String {
+    let mut out = String::new();
+    let mut rest = message;
+    while let Some(open) = rest.find('[') {
+        let Some(len) = rest[open..].find(']') else { break };
+        let items: Vec<&str> = rest[open + 1..open + len].split(", ").collect();
+        out.push_str(&rest[..=open]);
+        if items.len() > keep + 1 {
+            out.push_str(&items[..keep].join(", "));
+            out.push_str(&format!(", … {} more", items.len() - keep));
+        } else {
+            out.push_str(&items.join(", "));
+        }
+        out.push(']');
+        rest = &rest[open + len + 1..];
+    }
+    out.push_str(rest);
+    out
 }
 
 /// Loads the optimizer state and loop state of a checkpoint folder.
@@ -279,7 +327,25 @@ mod tests {
             best_val: None,
             val_loss: None,
             elapsed_s: 1.5,
+            nonfinite_in_a_row: 0,
         }
+    }
+
+    #[test]
+    fn long_lists_in_messages_are_cut() {
+        let message = "Missing tensors: [\"a\", \"b\", \"c\", \"d\", \"e\"] in [x, y]";
+        assert_eq!(
+            abbreviate_lists(message, 3),
+            "Missing tensors: [\"a\", \"b\", \"c\", … 2 more] in [x, y]"
+        );
+        assert_eq!(abbreviate_lists("[a, b, c, d] [", 3), "[a, b, c, d] [");
+    }
+
+    #[test]
+    fn a_missing_checkpoint_folder_is_named_as_such() {
+        let path = Path::new("/nonexistent/cfi2p-run");
+        let err = resolve(path).unwrap_err().to_string();
+        assert!(err.contains("/nonexistent/cfi2p-run: no such folder"), "{err}");
     }
 
     #[test]

@@ -267,6 +267,9 @@ pub enum BestCheckpoint {
 pub struct TrainSection {
     /// Seeds the model initialisation, dropout and the fine sampling's random fills (per step).
     pub seed: u64,
+    /// A step whose loss or gradients are NaN or infinite is skipped (no update of weights,
+    /// BatchNorm statistics or optimiser); this many in a row stop the run with an error.
+    pub max_nonfinite_in_a_row: usize,
     /// Coarse stage.
     pub coarse: StageConfig,
     /// Fine stage.
@@ -277,6 +280,7 @@ impl Default for TrainSection {
     fn default() -> Self {
         Self {
             seed: 2023,
+            max_nonfinite_in_a_row: 5,
             coarse: StageConfig {
                 epochs: 60,
                 batch_size: 8,
@@ -435,8 +439,10 @@ impl ExperimentConfig {
     /// Cross-table checks: the model's image size equals the data grid, the point proxies fit
     /// in the nodes, every count is positive and every threshold in range.
     pub fn validate(&self) -> Result<(), String> {
-        let model = self.model_config()?;
         let processing = self.data.processing();
+        // first: the processing's ranges are otherwise only checked at a run's first sample
+        processing.validate().map_err(|e| format!("data.processing: {e}"))?;
+        let model = self.model_config()?;
         let (gw, gh) = processing.grid_size();
         let image = &model.coarse.image;
         if (image.image_w, image.image_h) != (gw, gh) {
@@ -468,6 +474,9 @@ impl ExperimentConfig {
             if stage.eval_every_steps == Some(0) {
                 return Err(format!("{name}.eval_every_steps must be ≥ 1"));
             }
+        }
+        if self.train.max_nonfinite_in_a_row == 0 {
+            return Err("train.max_nonfinite_in_a_row must be ≥ 1".into());
         }
         if self.train.coarse.eval_every_steps.is_some() {
             return Err("train.coarse.eval_every_steps: registration needs the fine stage; set \
@@ -510,6 +519,17 @@ mod tests {
         assert_eq!(c.train.seed, 2023);
         assert!((c.schedule.coarse.lr_at(6) - 8e-4).abs() < 1e-12);
         assert_eq!(c.schedule.coarse.lr_at(5), 1e-3);
+    }
+
+    /// Fuzz finding (`cfi2p-fuzz --target experiment-toml --replay 0xabad30ac50becb84`, in
+    /// `configs/nuscenes-scene0916.toml`): a NaN perturbation amplitude passed validation.
+    #[test]
+    fn a_nan_perturbation_is_rejected_when_the_config_is_read() {
+        let bad = format!(
+            "{MINIMAL}[data.processing.perturbation]\nrotation_max_rad = [0.0, 1.5707963, nan]\n"
+        );
+        let e = ExperimentConfig::from_toml(&bad).unwrap_err();
+        assert!(e.contains("data.processing") && e.contains("rotation_max_rad[2]"), "{e}");
     }
 
     #[test]

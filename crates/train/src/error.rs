@@ -47,15 +47,22 @@ pub enum TrainError {
         /// The cause.
         source: std::io::Error,
     },
-    /// The loss became NaN or infinite.
-    #[error("non-finite {stage} loss {value} at step {step}")]
+    /// `[train] max_nonfinite_in_a_row` steps in a row were non-finite and skipped.
+    #[error(
+        "{count} non-finite {stage} steps in a row, the last at step {step} ({what}); stopped \
+         with the last good checkpoint kept: {checkpoint}"
+    )]
     NonFinite {
         /// `coarse` or `fine`.
         stage: &'static str,
-        /// The loss.
-        value: f32,
-        /// The global step.
+        /// How many in a row.
+        count: usize,
+        /// The global step of the last one.
         step: usize,
+        /// What went non-finite in it, and in which samples.
+        what: String,
+        /// The stage's last checkpoint pointer.
+        checkpoint: PathBuf,
     },
     /// Anything else, with its explanation.
     #[error("{0}")]

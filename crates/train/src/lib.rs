@@ -6,7 +6,8 @@
 //! - [`batch`]: the Burn batcher (samples → model inputs + coarse targets on the CPU).
 //! - [`source`]: dataset splits with the synthetic-frame cache.
 //! - [`stage`]: the coarse and fine losses of a batch.
-//! - [`trainer`]: our own loop, checkpoints ([`checkpoint`]) and exact resume.
+//! - [`trainer`]: our own loop, checkpoints ([`checkpoint`]) and exact resume; [`finite`]
+//!   names what made a skipped step non-finite.
 //! - [`eval`]: the test protocol and the paper's tables.
 //! - [`register`]: one image + one cloud → pose and overlay.
 //! - [`report`]: progress bars / log lines, `metrics.jsonl`, loss curves.
@@ -18,6 +19,7 @@ pub mod config;
 pub mod error;
 pub mod eval;
 pub mod export;
+pub mod finite;
 pub mod register;
 pub mod report;
 pub mod source;

@@ -28,7 +28,7 @@ pub struct MetricRecord {
     pub step: usize,
     /// Epoch of the step.
     pub epoch: usize,
-    /// `train` or `val`.
+    /// `train`, `val`, or `nonfinite` (a skipped step).
     pub kind: String,
     /// The loss.
     pub loss: Option<f32>,
@@ -38,6 +38,9 @@ pub struct MetricRecord {
     pub samples_per_s: Option<f64>,
     /// Fine candidates in the batch (fine lines), or validation batches without any.
     pub candidates: Option<usize>,
+    /// What went non-finite, and in which samples (`nonfinite` lines).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub note: Option<String>,
 }
 
 /// One line of `registration.jsonl`: the test protocol run during training.
@@ -408,6 +411,7 @@ mod tests {
             lr: Some(1e-3),
             samples_per_s: None,
             candidates: None,
+            note: None,
         };
         for (s, l) in [(1, 3.0), (2, 2.0), (2, 2.5), (3, 1.0)] {
             append_jsonl(&path, &rec(s, l)).unwrap();

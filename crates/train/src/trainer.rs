@@ -35,6 +35,7 @@ use crate::checkpoint::{self, BEST, LAST, LoopState};
 use crate::config::{BestCheckpoint, ExperimentConfig, OptimizerConfig, StageConfig, StepLrConfig};
 use crate::error::{Result, TrainError};
 use crate::eval::{EvalRun, evaluate_model};
+use crate::finite::{non_finite_gradients, non_finite_input, sample_name};
 use crate::report::{
     MetricRecord, Progress, RegistrationRecord, append_jsonl, append_registration, plot_losses,
     plot_registration,
@@ -76,6 +77,9 @@ pub struct TrainOptions {
     pub stop_after_step: Option<usize>,
     /// Print nothing.
     pub quiet: bool,
+    /// Fault injection: write a NaN into the first image of the batch at these global steps
+    /// (the non-finite-step tests).
+    pub nan_at_steps: Vec<usize>,
 }
 
 /// What a stage did.
@@ -85,6 +89,8 @@ pub struct StageOutcome {
     pub train_losses: Vec<(usize, f32)>,
     /// `(step, loss)` of every validation run by this call.
     pub val_losses: Vec<(usize, Option<f32>)>,
+    /// `(step, what went non-finite)` of every step skipped by this call.
+    pub skipped_steps: Vec<(usize, String)>,
     /// Best validation `(step, loss)` of the stage.
     pub best: Option<(usize, f32)>,
     /// Steps done in all.
@@ -115,21 +121,21 @@ fn git_commit(dir: &Path) -> String {
     }
 }
 
-/// Creates a new run folder under `[output] dir` with the resolved config and `run.json`.
+/// Creates a new run folder under `[output] dir` with the resolved config and `run.json`. The
+/// folder appears complete or not at all (written as a hidden temporary, then renamed), so a
+/// process killed while creating it leaves nothing that `--resume` would half-read.
 pub fn create_run(config: &ExperimentConfig, config_file: &Path) -> Result<PathBuf> {
     let now = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map(|d| d.as_secs())
         .unwrap_or(0);
-    let base = config.output.dir.join(format!("{}-{now}", config.output.name));
-    let mut dir = base.clone();
-    let mut k = 1;
-    while dir.exists() {
-        dir = PathBuf::from(format!("{}-{k}", base.display()));
-        k += 1;
-    }
-    std::fs::create_dir_all(&dir).map_err(|e| TrainError::io(&dir, e))?;
-    checkpoint::write_atomic(&dir.join(RUN_CONFIG), config.to_toml().as_bytes())?;
+    let name = format!("{}-{now}", config.output.name);
+    // unique per process and call (threads of one process may create runs at once)
+    static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+    let call = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let tmp = config.output.dir.join(format!(".tmp-{name}-{}-{call}", std::process::id()));
+    std::fs::create_dir_all(&tmp).map_err(|e| TrainError::io(&tmp, e))?;
+    checkpoint::write_atomic(&tmp.join(RUN_CONFIG), config.to_toml().as_bytes())?;
     let from = config_file.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     let info = RunInfo {
         git_commit: git_commit(from),
@@ -138,8 +144,22 @@ pub fn create_run(config: &ExperimentConfig, config_file: &Path) -> Result<PathB
         created_unix_s: now,
     };
     let json = serde_json::to_vec_pretty(&info).expect("run info serialises");
-    checkpoint::write_atomic(&dir.join(RUN_INFO), &json)?;
-    Ok(dir)
+    checkpoint::write_atomic(&tmp.join(RUN_INFO), &json)?;
+    // the first free name: renaming onto a run (a non-empty folder) fails, also when a
+    // process started in the same second took the name a moment ago
+    let base = config.output.dir.join(&name);
+    for k in 0.. {
+        let dir = match k {
+            0 => base.clone(),
+            k => PathBuf::from(format!("{}-{k}", base.display())),
+        };
+        match std::fs::rename(&tmp, &dir) {
+            Ok(()) => return Ok(dir),
+            Err(_) if dir.exists() => continue,
+            Err(e) => return Err(TrainError::io(&dir, e)),
+        }
+    }
+    unreachable!("the names are unbounded")
 }
 
 /// Reads the resolved config of a run folder.
@@ -415,6 +435,7 @@ impl<'a> StageRun<'a> {
                 best_val: None,
                 val_loss: None,
                 elapsed_s: start_elapsed_s,
+                nonfinite_in_a_row: 0,
             };
             return Ok((init(model_cfg), optimizer(&self.config.optimizer), state, true));
         }
@@ -466,25 +487,41 @@ impl<'a> StageRun<'a> {
         Ok(better)
     }
 
-    /// One optimizer step on a batch: the loss, the fine candidate count and the learning rate.
+    /// One optimizer step on a batch. A step whose loss or gradients are not finite changes
+    /// nothing: the model comes back as it was, BatchNorm statistics included, and the
+    /// optimiser is not stepped.
     fn train_step<M: Trainable>(
         &self,
         model: M,
         optim: &mut ModuleOptimizer,
         state: &LoopState,
         samples: Vec<Sample>,
-    ) -> Result<(M, f32, Option<usize>, f64)> {
+    ) -> Result<(M, Step)> {
+        let names: Vec<String> = samples.iter().map(sample_name).collect();
+        let inputs = non_finite_input(&samples);
         let batch = self.batcher.try_batch(samples, self.device)?;
         let seed = step_seed(self.config.train.seed, self.kind, state.step);
         self.device.seed(seed);
+        // the forward updates the BatchNorm running statistics in place (shared by clones);
+        // `valid()` copies them, and is otherwise only new handles on the same tensors
+        let before = model.valid();
         let (loss, l) = model.loss(&batch, self.config, true, seed)?;
         let value: f32 = loss.clone().into_scalar();
+        let skipped = |what: String| {
+            let inputs = inputs.map(|i| format!("; non-finite input: {i}")).unwrap_or_default();
+            Step::Skipped { what: format!("{what} in samples {}{inputs}", names.join(", ")) }
+        };
         if !value.is_finite() {
-            return Err(TrainError::NonFinite { stage: self.kind.name(), value, step: state.step });
+            return Ok((before.train(), skipped(format!("loss {value}"))));
         }
         let lr = self.schedule.lr_at(state.epoch);
         let grads = GradientsParams::from_grads(loss.backward(), &model);
-        Ok((optim.step(lr, model, grads), value, l, lr))
+        let bad = non_finite_gradients(&model, &grads);
+        if !bad.is_empty() {
+            let what = format!("gradient of {} (loss {value})", list_head(&bad, 3));
+            return Ok((before.train(), skipped(what)));
+        }
+        Ok((optim.step(lr, model, grads), Step::Done { loss: value, candidates: l, lr }))
     }
 
     /// The mean validation loss (`None` when no batch could be scored) and, for the fine stage,
@@ -519,13 +556,14 @@ impl<'a> StageRun<'a> {
 
     /// Appends one line to `metrics.jsonl`.
     fn record(&self, state: &LoopState, epoch: usize, line: Line) -> Result<()> {
-        let (kind, loss, lr, samples_per_s, candidates) = match line {
+        let (kind, loss, lr, samples_per_s, candidates, note) = match line {
             Line::Train { loss, lr, samples_per_s, candidates } => {
-                ("train", Some(loss), Some(lr), Some(samples_per_s), candidates)
+                ("train", Some(loss), Some(lr), Some(samples_per_s), candidates, None)
             }
             Line::Val { loss, empty } => {
-                ("val", loss, None, None, (self.kind == StageKind::Fine).then_some(empty))
+                ("val", loss, None, None, (self.kind == StageKind::Fine).then_some(empty), None)
             }
+            Line::NonFinite { what } => ("nonfinite", None, None, None, None, Some(what)),
         };
         append_jsonl(
             &self.metrics,
@@ -538,6 +576,7 @@ impl<'a> StageRun<'a> {
                 lr,
                 samples_per_s,
                 candidates,
+                note,
             },
         )
     }
@@ -593,10 +632,28 @@ impl<'a> StageRun<'a> {
     }
 }
 
+/// What a training step did.
+enum Step {
+    /// The optimiser stepped.
+    Done { loss: f32, candidates: Option<usize>, lr: f64 },
+    /// Nothing changed: `what` went non-finite.
+    Skipped { what: String },
+}
+
 /// A line of `metrics.jsonl`.
 enum Line {
     Train { loss: f32, lr: f64, samples_per_s: f64, candidates: Option<usize> },
     Val { loss: Option<f32>, empty: usize },
+    NonFinite { what: String },
+}
+
+/// The first `n` names and how many more.
+fn list_head(names: &[String], n: usize) -> String {
+    let head = names[..names.len().min(n)].join(", ");
+    match names.len().saturating_sub(n) {
+        0 => head,
+        more => format!("{head} and {more} more"),
+    }
 }
 
 /// Trains a stage, or resumes it from its last checkpoint: train → validate → evaluate →
@@ -619,6 +676,7 @@ fn run_stage<M: Trainable>(
     let mut outcome = StageOutcome {
         train_losses: Vec::new(),
         val_losses: Vec::new(),
+        skipped_steps: Vec::new(),
         best: state.best_val,
         steps_done: state.step,
         total_steps: run.total,
@@ -655,17 +713,45 @@ fn run_stage<M: Trainable>(
                 break;
             }
             // 1. train
-            let samples =
+            let mut samples =
                 rx.recv().map_err(|_| TrainError::Other("the data loader stopped".into()))??;
-            let (next, loss, candidates, lr) =
-                run.train_step(model, &mut optim, &state, samples)?;
+            if options.nan_at_steps.contains(&state.step) {
+                samples[0].img[0] = f32::NAN;
+            }
+            let (next, step) = run.train_step(model, &mut optim, &state, samples)?;
             model = next;
+            let step_index = state.step;
             let epoch = advance(&mut state, run.steps_per_epoch);
-            let samples_per_s = stage.batch_size as f64 / tick.elapsed().as_secs_f64().max(1e-9);
+            match step {
+                Step::Done { loss, candidates, lr } => {
+                    state.nonfinite_in_a_row = 0;
+                    let elapsed = tick.elapsed().as_secs_f64().max(1e-9);
+                    let samples_per_s = stage.batch_size as f64 / elapsed;
+                    outcome.train_losses.push((state.step, loss));
+                    progress.step(state.step, epoch, loss, lr, samples_per_s);
+                    run.record(&state, epoch, Line::Train { loss, lr, samples_per_s, candidates })?;
+                }
+                Step::Skipped { what } => {
+                    state.nonfinite_in_a_row += 1;
+                    let message =
+                        format!("{} step {step_index} skipped: non-finite {what}", kind.name());
+                    if !run.quiet {
+                        progress.println(&message);
+                    }
+                    run.record(&state, epoch, Line::NonFinite { what: what.clone() })?;
+                    outcome.skipped_steps.push((step_index, what.clone()));
+                    if state.nonfinite_in_a_row >= config.train.max_nonfinite_in_a_row {
+                        return Err(TrainError::NonFinite {
+                            stage: kind.name(),
+                            count: state.nonfinite_in_a_row,
+                            step: step_index,
+                            what,
+                            checkpoint: run.stage_dir.join(LAST),
+                        });
+                    }
+                }
+            }
             tick = Instant::now();
-            outcome.train_losses.push((state.step, loss));
-            progress.step(state.step, epoch, loss, lr, samples_per_s);
-            run.record(&state, epoch, Line::Train { loss, lr, samples_per_s, candidates })?;
 
             // 2. validate
             let at_end = state.step == run.total;
@@ -712,4 +798,47 @@ fn advance(state: &mut LoopState, steps_per_epoch: usize) -> usize {
 /// A validation loss for the log: `none` when no batch had candidates to score.
 fn format_loss(loss: Option<f32>) -> String {
     loss.map_or_else(|| "none (no scored batch)".to_string(), |l| format!("{l:.4}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn runs_started_together_get_distinct_complete_folders() {
+        let file = cfi2p_testkit::workspace_root().join("configs/test-tiny.toml");
+        let mut config = ExperimentConfig::from_file(&file).unwrap();
+        config.output.dir = std::env::temp_dir().join(format!("cfi2p-runs-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&config.output.dir);
+        // four at once: they mostly share the second, so the rename race is met
+        let dirs: Vec<PathBuf> = std::thread::scope(|s| {
+            let handles: Vec<_> =
+                (0..4).map(|_| s.spawn(|| create_run(&config, &file).unwrap())).collect();
+            handles.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        let mut unique = dirs.clone();
+        unique.sort();
+        unique.dedup();
+        assert_eq!(unique.len(), 4, "{dirs:?}");
+        for dir in &dirs {
+            assert_eq!(open_run(dir).unwrap(), config);
+            assert!(dir.join(RUN_INFO).is_file());
+        }
+        // nothing half-made is left beside them
+        let entries = std::fs::read_dir(&config.output.dir).unwrap().count();
+        assert_eq!(entries, 4);
+        std::fs::remove_dir_all(&config.output.dir).ok();
+        // a run that takes the name first (here: made before, for this second and the next)
+        // is never overwritten
+        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap();
+        for s in [now.as_secs(), now.as_secs() + 1] {
+            let taken = config.output.dir.join(format!("test-tiny-{s}"));
+            std::fs::create_dir_all(&taken).unwrap();
+            std::fs::write(taken.join("mine"), b"keep").unwrap();
+        }
+        let dir = create_run(&config, &file).unwrap();
+        assert!(dir.file_name().unwrap().to_string_lossy().ends_with("-1"), "{}", dir.display());
+        assert!(open_run(&dir).is_ok());
+        std::fs::remove_dir_all(&config.output.dir).ok();
+    }
 }
