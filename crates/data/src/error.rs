@@ -64,6 +64,10 @@ pub enum DataError {
         #[source]
         source: image::ImageError,
     },
+    /// An image whose header claims more pixels than the file can hold, or more than the
+    /// loader accepts: rejected before the decoder allocates for it.
+    #[error("image {path}: {reason}")]
+    ImageTooLarge { path: PathBuf, reason: String },
     /// An image that is smaller than the crop (after resizing).
     #[error(
         "image {path} is {width}×{height} after resizing, smaller than the {crop_width}×{crop_height} crop"
@@ -105,7 +109,7 @@ impl DataError {
             Self::PointOutOfRange { .. } => "point out of range",
             Self::ImageCalibrationMismatch { .. } => "image size contradicts the calibration",
             Self::TooFewPoints { .. } => "too few points",
-            Self::Image { .. } => "undecodable image",
+            Self::Image { .. } | Self::ImageTooLarge { .. } => "undecodable image",
             Self::ImageTooSmall { .. } => "image smaller than the crop",
             Self::MissingFile { .. } => "missing file",
             Self::Table { .. } => "bad table",

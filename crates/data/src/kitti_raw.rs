@@ -189,8 +189,11 @@ pub fn voxel_down_sample(scan: &VelodyneScan, voxel_size: f64) -> VelodyneScan {
                 }
             }
         }
+        // no finite distance at all (a NaN or infinite coordinate, which the readers reject
+        // but a caller's cloud may hold): the voxel's first point, rather than no point
+        let nearest = if best.0 == usize::MAX { group[0].1 as usize } else { best.0 };
         points.push(centroid);
-        reflectance.push(scan.reflectance[best.0]);
+        reflectance.push(scan.reflectance[nearest]);
     }
     VelodyneScan { points, reflectance }
 }
@@ -487,6 +490,20 @@ mod tests {
         assert_eq!(layout.num_frames(0).unwrap(), 1);
         assert!(layout.poses(0).unwrap().is_none());
         std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    /// Fuzz finding (`cfi2p-fuzz --target nuscenes-tables --replay 0x81987385bc9c3cd3`): a
+    /// cloud with NaN points (a neighbour keyframe moved by a zero quaternion) left every
+    /// distance NaN, and the intensity was read at index `usize::MAX`.
+    #[test]
+    fn a_voxel_without_any_finite_distance_keeps_its_first_point() {
+        let scan = VelodyneScan {
+            points: vec![[1.0, 2.0, 3.0], [f32::NAN, 0.0, 0.0], [f32::NAN, f32::NAN, f32::NAN]],
+            reflectance: vec![0.5, 0.25, 0.75],
+        };
+        let voxels = voxel_down_sample(&scan, REFERENCE_VOXEL_SIZE);
+        assert_eq!(voxels.points.len(), voxels.reflectance.len());
+        assert!(voxels.reflectance.iter().all(|r| scan.reflectance.contains(r)));
     }
 
     #[test]

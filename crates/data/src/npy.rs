@@ -84,7 +84,14 @@ impl<T: NpyElement> NpyArray<T> {
                 T::SIZE
             ));
         }
-        let count = header.shape.iter().product::<usize>();
+        // checked: a corrupt shape such as (2^62 + 1, 4) wraps to a small product in release
+        // builds, which a short body then matches (and the Fortran reorder indexes past it)
+        let count = header
+            .shape
+            .iter()
+            .try_fold(1usize, |n, &d| n.checked_mul(d))
+            .and_then(|n| n.checked_mul(T::SIZE).map(|_| n))
+            .ok_or_else(|| format!("shape {:?} holds more elements than memory", header.shape))?;
         let body = &bytes[data_start..];
         if body.len() != count * T::SIZE {
             return Err(format!(
@@ -165,10 +172,14 @@ impl Header {
             v if v.starts_with("False") => false,
             v => return Err(format!("fortran_order is {v:?}")),
         };
-        let shape_text = raw_value(text, "shape")?;
-        let open = shape_text.find('(').ok_or("shape is not a tuple")?;
-        let close = shape_text.find(')').ok_or("shape is not a tuple")?;
-        let shape = shape_text[open + 1..close]
+        // the value must open with the tuple: searching `(` and `)` anywhere sliced
+        // `'shape':  8)(3, 8)` from the `(` to the earlier `)` and panicked
+        let inner = raw_value(text, "shape")?
+            .trim_start()
+            .strip_prefix('(')
+            .and_then(|rest| rest.find(')').map(|close| &rest[..close]))
+            .ok_or("shape is not a tuple")?;
+        let shape = inner
             .split(',')
             .map(str::trim)
             .filter(|s| !s.is_empty())
@@ -292,6 +303,36 @@ pub(crate) mod tests {
         v2.extend_from_slice(&header_len.to_le_bytes());
         v2.extend_from_slice(&v1[10..]);
         assert_eq!(NpyArray::<f32>::parse(&v2).unwrap().data, vec![7.0]);
+    }
+
+    /// A shape whose element count overflows `usize` (2^62 + 1 rows of 4 floats: 4 elements,
+    /// 16 bytes, after wrapping) is an error, not a 16-byte body accepted for it (the Fortran
+    /// reorder then read past the data and panicked; `register::read_cloud` reserved 2^62
+    /// points).
+    #[test]
+    fn a_shape_that_overflows_is_an_error() {
+        for fortran in [false, true] {
+            let bytes = npy_bytes("<f4", fortran, &[(1 << 62) + 1, 4], &[0u8; 16]);
+            let message = NpyArray::<f32>::parse(&bytes).unwrap_err();
+            assert!(message.contains("more elements than memory"), "{message}");
+        }
+        let bytes = npy_bytes("<f8", false, &[1 << 61, 1], &[]);
+        assert!(NpyArray::<f64>::parse(&bytes).is_err(), "count · 8 bytes overflows too");
+    }
+
+    /// Fuzz finding (`cfi2p-fuzz --target npy --replay 0xb5bdae06932ad8ec`): a header whose
+    /// shape reads `8)(3, 8)` sliced from the `(` to the earlier `)` and panicked.
+    #[test]
+    fn a_parenthesis_before_the_shape_tuple_is_an_error() {
+        let header = "{'descr': '<f4', 'fortran_order': False, 'shape':  8)(3, 8), }\n";
+        let mut bad = b"\x93NUMPY\x01\x00".to_vec();
+        bad.extend_from_slice(&(header.len() as u16).to_le_bytes());
+        bad.extend_from_slice(header.as_bytes());
+        bad.extend_from_slice(&f32_body(&[0.0; 24]));
+        let message = NpyArray::<f32>::parse(&bad).unwrap_err();
+        assert!(message.contains("shape is not a tuple"), "{message}");
+        let spaced = "{'descr': '<f4', 'fortran_order': False, 'shape':   ( 3 , 8 ), }";
+        assert_eq!(Header::parse(spaced).unwrap().shape, vec![3, 8]);
     }
 
     #[test]

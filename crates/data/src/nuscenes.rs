@@ -38,6 +38,10 @@ const EGO_HALF_LENGTH_M: f32 = 2.7;
 pub const TOP_CROP_ROWS: usize = 100;
 pub const IMAGE_SCALE: f64 = 0.2;
 
+/// A devkit rotation is a unit quaternion to ~1e-9; one further off than this was edited or
+/// corrupted (a zero one has no rotation at all and would turn every point into NaN).
+const QUATERNION_NORM_TOL: f64 = 1e-3;
+
 /// How neighbouring clouds are accumulated into the keyframe's LiDAR frame.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -194,6 +198,25 @@ fn by_token<T>(rows: Vec<T>, token: impl Fn(&T) -> &String) -> HashMap<String, T
     rows.into_iter().map(|row| (token(&row).clone(), row)).collect()
 }
 
+/// Checks a pose row: a finite translation and a unit quaternion (within
+/// [`QUATERNION_NORM_TOL`]); the error names the table and the row.
+fn check_pose(
+    path: &Path,
+    token: &str,
+    translation: &[f64; 3],
+    rotation: &[f64; 4],
+) -> Result<(), DataError> {
+    let norm = rotation.iter().map(|v| v * v).sum::<f64>().sqrt();
+    let reason = if !translation.iter().all(|v| v.is_finite()) {
+        format!("row {token}: translation {translation:?} is not finite")
+    } else if !((norm - 1.0).abs() <= QUATERNION_NORM_TOL) {
+        format!("row {token}: rotation {rotation:?} is not a unit quaternion (norm {norm})")
+    } else {
+        return Ok(());
+    };
+    Err(DataError::Table { path: path.to_path_buf(), reason })
+}
+
 fn rigid<From, To>(translation: &[f64; 3], rotation: &[f64; 4]) -> Rigid3<From, To> {
     let [w, x, y, z] = *rotation;
     let q = UnitQuaternion::from_quaternion(Quaternion::new(w, x, y, z));
@@ -218,8 +241,13 @@ impl NuScenesDevkit {
             path: dir.join(format!("{table}.json")),
             reason: format!("row {token}: `{field}` = {target:?} resolves to nothing"),
         };
+        for row in ego_poses.values() {
+            check_pose(&dir.join("ego_pose.json"), &row.token, &row.translation, &row.rotation)?;
+        }
         let mut channels = HashMap::new();
         for row in calibrated.values() {
+            let path = dir.join("calibrated_sensor.json");
+            check_pose(&path, &row.token, &row.translation, &row.rotation)?;
             let sensor = sensors.get(&row.sensor_token).ok_or_else(|| {
                 broken("calibrated_sensor", &row.token, "sensor_token", &row.sensor_token)
             })?;
@@ -303,7 +331,18 @@ impl NuScenesDevkit {
             })?;
             let mut token = scene.first_sample_token.clone();
             let mut index = 0;
+            let mut seen = std::collections::HashSet::new();
             while !token.is_empty() && index <= scene.nbr_samples {
+                // a chain that comes back to a sample would run for `nbr_samples` steps (any
+                // number the table says) and list the same keyframes over and over
+                if !seen.insert(token.clone()) {
+                    return Err(DataError::Table {
+                        path: self.root.join(&self.version).join("sample.json"),
+                        reason: format!(
+                            "scene {name:?}: the `next` chain returns to sample {token}"
+                        ),
+                    });
+                }
                 let sample = self.samples.get(&token).ok_or_else(|| DataError::Table {
                     path: self.root.join(&self.version).join("sample.json"),
                     reason: format!("no sample row {token} (scene {name:?})"),
@@ -479,7 +518,10 @@ impl NuScenesDevkit {
             let other = read_pcd_bin(&path).map_err(|e| name_token(e, token))?;
             let to_reference: Rigid3<Lidar, Lidar> =
                 world_to_reference * self.sensor_to_world::<Lidar>(row);
-            scan.points.extend(to_reference.transform_points_f32(&other.points));
+            let moved = to_reference.transform_points_f32(&other.points);
+            // poses far apart (a corrupt ego pose) move the neighbour out of any sensor's range
+            crate::process::check_cloud(&path, &moved)?;
+            scan.points.extend(moved);
             scan.reflectance.extend(other.reflectance);
         }
 
@@ -610,6 +652,106 @@ mod tests {
         let message = read_pcd_bin(&sweeps.join("b.pcd.bin")).unwrap_err().to_string();
         assert!(message.contains("missing LIDAR_TOP sweep"), "{message}");
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// Tables of one scene with two keyframes (LIDAR_TOP and CAM_FRONT), written under
+    /// `dir/v1.0-test/`; `edit` changes them first.
+    fn write_tables(
+        dir: &Path,
+        edit: impl FnOnce(&mut serde_json::Map<String, serde_json::Value>),
+    ) {
+        use serde_json::json;
+        let q = json!([1.0, 0.0, 0.0, 0.0]);
+        let row = |token: &str, sample: &str, calib: &str, prev: &str, next: &str| {
+            json!({"token": token, "sample_token": sample, "ego_pose_token": format!("e{token}"),
+                   "calibrated_sensor_token": calib, "timestamp": 1, "is_key_frame": true,
+                   "filename": format!("samples/{token}"), "prev": prev, "next": next})
+        };
+        let mut tables = serde_json::Map::new();
+        tables.insert(
+            "scene".into(),
+            json!([{"token": "sc", "name": "scene-1",
+            "first_sample_token": "s1", "nbr_samples": 2}]),
+        );
+        tables.insert(
+            "sample".into(),
+            json!([
+            {"token": "s1", "timestamp": 1, "prev": "", "next": "s2", "scene_token": "sc"},
+            {"token": "s2", "timestamp": 2, "prev": "s1", "next": "", "scene_token": "sc"}]),
+        );
+        tables.insert(
+            "sample_data".into(),
+            json!([
+                row("l1", "s1", "cl", "", "l2"),
+                row("l2", "s2", "cl", "l1", ""),
+                row("c1", "s1", "cc", "", "c2"),
+                row("c2", "s2", "cc", "c1", "")
+            ]),
+        );
+        tables.insert(
+            "ego_pose".into(),
+            json!(["el1", "el2", "ec1", "ec2"].map(
+                |t| json!({"token": t, "translation": [1.0, 2.0, 0.0], "rotation": q.clone()})
+            )),
+        );
+        tables.insert("calibrated_sensor".into(), json!([
+            {"token": "cl", "sensor_token": "sl", "translation": [0.0, 0.0, 1.8], "rotation": q.clone(),
+             "camera_intrinsic": []},
+            {"token": "cc", "sensor_token": "sc", "translation": [1.0, 0.0, 1.5],
+             "rotation": [0.5, -0.5, 0.5, -0.5],
+             "camera_intrinsic": [[100.0, 0.0, 32.0], [0.0, 100.0, 60.0], [0.0, 0.0, 1.0]]}]));
+        tables.insert(
+            "sensor".into(),
+            json!([{"token": "sl", "channel": "LIDAR_TOP"},
+            {"token": "sc", "channel": "CAM_FRONT"}]),
+        );
+        edit(&mut tables);
+        let version = dir.join("v1.0-test");
+        std::fs::create_dir_all(&version).unwrap();
+        for (name, rows) in tables {
+            std::fs::write(version.join(format!("{name}.json")), rows.to_string()).unwrap();
+        }
+    }
+
+    /// Fuzz finding (`cfi2p-fuzz --target nuscenes-tables --replay 0x81987385bc9c3cd3`): an
+    /// ego pose with rotation `[0, 0, 0, 0]` opened fine, turned the accumulated neighbour
+    /// keyframe into NaN points, and voxel down-sampling then indexed with `usize::MAX`.
+    #[test]
+    fn a_pose_that_is_not_a_rotation_is_a_table_error() {
+        let dir = std::env::temp_dir().join(format!("cfi2p-nuscenes-poses-{}", std::process::id()));
+        write_tables(&dir, |_| {});
+        let devkit = NuScenesDevkit::open(&dir, "v1.0-test").unwrap();
+        assert_eq!(devkit.samples(&["scene-1".into()]).unwrap().len(), 2);
+        for (table, field, value) in [
+            ("ego_pose", "rotation", serde_json::json!([0.0, 0.0, 0.0, 0.0])),
+            ("calibrated_sensor", "rotation", serde_json::json!([1.5, 0.0, 0.0, 0.0])),
+        ] {
+            write_tables(&dir, |t| t[table][0][field] = value);
+            let message = NuScenesDevkit::open(&dir, "v1.0-test").unwrap_err().to_string();
+            assert!(
+                message.contains(&format!("{table}.json")) && message.contains("unit quaternion"),
+                "{message}"
+            );
+        }
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// A `next` chain that loops, with `nbr_samples` huge, kept `samples` walking (and
+    /// pushing the same keyframes) for as many steps as the table claimed.
+    #[test]
+    fn a_sample_chain_that_loops_is_a_table_error() {
+        let dir = std::env::temp_dir().join(format!("cfi2p-nuscenes-loop-{}", std::process::id()));
+        write_tables(&dir, |t| {
+            t["sample"][1]["next"] = "s1".into();
+            t["scene"][0]["nbr_samples"] = u64::MAX.into();
+        });
+        let devkit = NuScenesDevkit::open(&dir, "v1.0-test").unwrap();
+        let message = devkit.samples(&["scene-1".into()]).unwrap_err().to_string();
+        assert!(
+            message.contains("sample.json") && message.contains("returns to sample s1"),
+            "{message}"
+        );
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

@@ -77,7 +77,10 @@ impl ProcessingConfig {
         )
     }
 
-    fn validate(&self) -> Result<(), DataError> {
+    /// Checks the sizes and ranges: positive counts and scales, and perturbation and colour
+    /// jitter ranges the draws can use (finite; a NaN or infinite amplitude would only fail,
+    /// or panic in the range sampler, at the first sample of a run).
+    pub fn validate(&self) -> Result<(), DataError> {
         let bad = |what: &str| Err(DataError::Config(what.to_string()));
         if self.num_points == 0 || self.num_nodes == 0 {
             return bad("num_points and num_nodes must be positive");
@@ -87,6 +90,24 @@ impl ProcessingConfig {
         }
         if !(self.resize_scale > 0.0 && self.grid_scale > 0.0) {
             return bad("resize_scale and grid_scale must be positive");
+        }
+        self.perturbation
+            .validate()
+            .map_err(|e| DataError::Config(format!("perturbation: {e}")))?;
+        let jitter = &self.color_jitter;
+        for (name, (lo, hi), range) in [
+            ("brightness", jitter.brightness, (0.0, f64::MAX)),
+            ("contrast", jitter.contrast, (0.0, f64::MAX)),
+            ("saturation", jitter.saturation, (0.0, f64::MAX)),
+            ("hue", jitter.hue, (-0.5, 0.5)),
+        ] {
+            // (a reversed interval draws its low end, as before)
+            if !(lo >= range.0 && lo <= range.1 && hi >= range.0 && hi <= range.1) {
+                return Err(DataError::Config(format!(
+                    "color_jitter.{name} = ({lo}, {hi}) must lie within [{}, {}]",
+                    range.0, range.1
+                )));
+            }
         }
         Ok(())
     }
@@ -445,6 +466,31 @@ mod tests {
     use crate::draws::SeededDraws;
     use crate::{DatasetKind, SampleDraws};
     use rand::{RngExt, SeedableRng};
+
+    /// Fuzz finding (`cfi2p-fuzz --target experiment-toml --replay 0xabad30ac50becb84`): a
+    /// config with `rotation_max_rad = [0.0, 1.5707963, nan]` passed every check and failed
+    /// only at a run's first sample; an infinite colour-jitter bound would panic in the range
+    /// sampler there.
+    #[test]
+    fn ranges_the_draws_cannot_use_are_config_errors() {
+        let mut config = ProcessingConfig::kitti();
+        config.validate().unwrap();
+        config.perturbation.rotation_max_rad = [0.0, 1.5, f64::NAN];
+        let message = config.validate().unwrap_err().to_string();
+        assert!(message.contains("rotation_max_rad[2]"), "{message}");
+        for (jitter, name) in [
+            (
+                ColorJitterConfig { brightness: (0.8, f64::INFINITY), ..Default::default() },
+                "brightness",
+            ),
+            (ColorJitterConfig { hue: (-0.1, f64::NAN), ..Default::default() }, "hue"),
+            (ColorJitterConfig { contrast: (-1.0, 1.2), ..Default::default() }, "contrast"),
+        ] {
+            let config = ProcessingConfig { color_jitter: jitter, ..ProcessingConfig::kitti() };
+            let message = config.validate().unwrap_err().to_string();
+            assert!(message.contains(&format!("color_jitter.{name}")), "{message}");
+        }
+    }
 
     /// A small frame: 3000 points in front of a 200×100 camera, identity extrinsics.
     fn small_frame() -> CameraFrame {

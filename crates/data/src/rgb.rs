@@ -13,6 +13,31 @@ pub struct RgbImage {
     pub data: Vec<u8>,
 }
 
+/// The most decoded bytes a PNG file byte can justify: deflate expands at most 1032:1, a PNG
+/// of bit depth 1 holds 8 pixels a byte of its raw rows, and a decoded pixel is at most 8 bytes
+/// (RGBA, 16 bits a channel): 1032 · 8 · 8. A header claiming more than this times the file
+/// size describes an image the file cannot hold.
+pub const MAX_PNG_BYTES_PER_FILE_BYTE: usize = 1032 * 8 * 8;
+
+/// The same for JPEG: every 8×8 block of the full-resolution component costs at least one bit
+/// (its DC code, whatever the scan order), and a pixel decodes to at most 4 bytes (CMYK):
+/// 64 · 4 · 8. The decoder fills whatever a truncated file lacks, so without this bound a
+/// 360-byte header claiming 4000×5000 pixels decodes to 60 MB of grey.
+pub const MAX_JPEG_BYTES_PER_FILE_BYTE: usize = 64 * 4 * 8;
+
+/// The bound of a format: [`MAX_JPEG_BYTES_PER_FILE_BYTE`] for JPEG, else
+/// [`MAX_PNG_BYTES_PER_FILE_BYTE`] (the loosest: PNG's).
+pub fn max_decoded_bytes_per_file_byte(format: Option<image::ImageFormat>) -> usize {
+    match format {
+        Some(image::ImageFormat::Jpeg) => MAX_JPEG_BYTES_PER_FILE_BYTE,
+        _ => MAX_PNG_BYTES_PER_FILE_BYTE,
+    }
+}
+
+/// The largest image side the loader decodes: far above any camera of the datasets (KITTI
+/// 1242, nuScenes 1600) and 8K video (7680), so that only a corrupt header reaches it.
+pub const MAX_IMAGE_SIDE: u32 = 16384;
+
 /// Fixed-point weight scale of OpenCV's 8-bit bilinear resize (`INTER_RESIZE_COEF_BITS = 11`).
 const RESIZE_COEF_BITS: u32 = 11;
 const RESIZE_COEF_SCALE: f32 = (1 << RESIZE_COEF_BITS) as f32;
@@ -30,14 +55,40 @@ impl RgbImage {
     }
 
     /// Decodes a PNG or JPEG file into RGB (grey or RGBA are converted).
+    ///
+    /// The header is checked before the decoder allocates the image: at most
+    /// [`MAX_IMAGE_SIDE`] pixels a side, and no more decoded bytes than the file can hold
+    /// ([`max_decoded_bytes_per_file_byte`] a file byte). A few hundred bytes claiming
+    /// 9000×15000 pixels would otherwise have the decoder allocate 400 MB before it finds
+    /// the data missing.
     pub fn load(path: impl AsRef<Path>) -> Result<Self, DataError> {
         let path = path.as_ref();
         if !path.is_file() {
             return Err(DataError::MissingFile { path: path.to_path_buf(), what: "image".into() });
         }
-        let decoded = image::open(path)
-            .map_err(|source| DataError::Image { path: path.to_path_buf(), source })?
-            .into_rgb8();
+        let image_error = |source| DataError::Image { path: path.to_path_buf(), source };
+        let file_bytes = std::fs::metadata(path).map_err(|e| DataError::io(path, e))?.len();
+        // the format from the extension, as `image::open` does
+        let mut reader = image::ImageReader::open(path).map_err(|e| DataError::io(path, e))?;
+        let mut limits = image::Limits::default();
+        limits.max_image_width = Some(MAX_IMAGE_SIDE);
+        limits.max_image_height = Some(MAX_IMAGE_SIDE);
+        reader.limits(limits);
+        let ratio = max_decoded_bytes_per_file_byte(reader.format());
+        let decoder = reader.into_decoder().map_err(image_error)?;
+        let (width, height) = image::ImageDecoder::dimensions(&decoder);
+        let claimed = image::ImageDecoder::total_bytes(&decoder);
+        let justified = file_bytes.saturating_mul(ratio as u64);
+        if claimed > justified {
+            return Err(DataError::ImageTooLarge {
+                path: path.to_path_buf(),
+                reason: format!(
+                    "the header claims {width}×{height} pixels ({claimed} decoded bytes), more \
+                     than a {file_bytes}-byte file can hold (truncated or corrupt?)"
+                ),
+            });
+        }
+        let decoded = image::DynamicImage::from_decoder(decoder).map_err(image_error)?.into_rgb8();
         let (width, height) = (decoded.width() as usize, decoded.height() as usize);
         Ok(Self { width, height, data: decoded.into_raw() })
     }
@@ -185,6 +236,91 @@ mod tests {
             }
         }
         RgbImage::new(width, height, data).unwrap()
+    }
+
+    /// A PNG of `width × height` whose IHDR then claims `claim` (CRC fixed, so that the decoder
+    /// believes it).
+    fn png_claiming(width: u32, height: u32, claim: (u32, u32)) -> Vec<u8> {
+        fn crc32(bytes: &[u8]) -> u32 {
+            let mut c = 0xFFFF_FFFFu32;
+            for &b in bytes {
+                c ^= b as u32;
+                for _ in 0..8 {
+                    c = if c & 1 != 0 { 0xEDB8_8320 ^ (c >> 1) } else { c >> 1 };
+                }
+            }
+            !c
+        }
+        let image =
+            image::RgbImage::from_fn(width, height, |x, y| image::Rgb([x as u8, y as u8, 7]));
+        let mut png = Vec::new();
+        image::DynamicImage::ImageRgb8(image)
+            .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+            .unwrap();
+        // signature (8), IHDR length (4), "IHDR" (4), width, height, …; CRC over type + data
+        assert_eq!(&png[12..16], b"IHDR");
+        png[16..20].copy_from_slice(&claim.0.to_be_bytes());
+        png[20..24].copy_from_slice(&claim.1.to_be_bytes());
+        let crc = crc32(&png[12..29]);
+        png[29..33].copy_from_slice(&crc.to_be_bytes());
+        png
+    }
+
+    /// Fuzz finding (`cfi2p-fuzz --target png --replay 0xe0c2012208e3a190`): a 513-byte PNG
+    /// (a 24×12 crop of KITTI seq 04 image_2/000000.png) whose IHDR claims 393240×360 made the
+    /// decoder allocate 405 MiB before finding the data missing.
+    #[test]
+    fn a_header_claiming_more_than_the_file_holds_is_rejected_before_decoding() {
+        let dir = std::env::temp_dir().join(format!("cfi2p-rgb-claims-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("claims.png");
+        // the side limit stops the first (MAX_IMAGE_SIDE), the ratio bound the second
+        for (claim, expect) in [((393_240, 360), "exceeds limit"), ((4000, 3000), "4000×3000")] {
+            std::fs::write(&path, png_claiming(24, 12, claim)).unwrap();
+            let message = RgbImage::load(&path).unwrap_err().to_string();
+            assert!(message.contains("claims.png") && message.contains(expect), "{message}");
+        }
+        // 36 MB from ~100 bytes: rejected as too large for the file, before decoding
+        std::fs::write(&path, png_claiming(24, 12, (4000, 3000))).unwrap();
+        assert!(matches!(RgbImage::load(&path), Err(DataError::ImageTooLarge { .. })));
+        // an honest file of the same size decodes
+        std::fs::write(&path, png_claiming(24, 12, (24, 12))).unwrap();
+        assert_eq!(RgbImage::load(&path).unwrap().width, 24);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    /// Fuzz finding (`cfi2p-fuzz --target jpeg`, case seed `0xa1a122079c2f6c81`): a 360-byte
+    /// JPEG whose frame header claims thousands of pixels a side decoded (filled in by the
+    /// decoder) to 64 MiB in 300 ms.
+    #[test]
+    fn a_jpeg_claiming_more_than_it_can_code_is_rejected() {
+        let dir = std::env::temp_dir().join(format!("cfi2p-rgb-jpeg-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("claims.jpg");
+        let encode = |image: image::RgbImage| {
+            let mut jpeg = Vec::new();
+            image::DynamicImage::ImageRgb8(image)
+                .write_to(&mut std::io::Cursor::new(&mut jpeg), image::ImageFormat::Jpeg)
+                .unwrap();
+            jpeg
+        };
+        let mut jpeg = encode(image::RgbImage::from_fn(16, 8, |x, y| {
+            image::Rgb([x as u8 * 9, y as u8 * 20, 7])
+        }));
+        // the baseline frame header (FFC0): length, precision, then height and width
+        let sof = jpeg.windows(2).position(|w| w == [0xFF, 0xC0]).unwrap();
+        jpeg[sof + 5..sof + 7].copy_from_slice(&3000u16.to_be_bytes());
+        jpeg[sof + 7..sof + 9].copy_from_slice(&4000u16.to_be_bytes());
+        std::fs::write(&path, &jpeg).unwrap();
+        let message = RgbImage::load(&path).unwrap_err().to_string();
+        assert!(message.contains("claims.jpg") && message.contains("4000×3000"), "{message}");
+        // the most compressible real frame, flat grey at nuScenes' size, is well within it
+        let flat = encode(image::RgbImage::from_pixel(1600, 900, image::Rgb([128, 128, 128])));
+        let ratio = (1600 * 900 * 3) as f64 / flat.len() as f64;
+        assert!(ratio * 2.0 < MAX_JPEG_BYTES_PER_FILE_BYTE as f64, "ratio {ratio:.0}");
+        std::fs::write(&path, &flat).unwrap();
+        assert_eq!(RgbImage::load(&path).unwrap().width, 1600);
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

@@ -74,6 +74,17 @@ pub enum WeightError {
         /// File keys that no parameter took.
         unused: Vec<String>,
     },
+    /// An integer tensor holds a value outside the model's `i32` integers (Burn's narrowing
+    /// cast would panic on it).
+    #[error("tensor `{key}` of {file}: value {value} does not fit the model's i32 integers")]
+    IntOutOfRange {
+        /// The key.
+        key: String,
+        /// The file the state dict was read from.
+        file: String,
+        /// The first value out of range.
+        value: i64,
+    },
     /// A tensor has an unexpected dtype for the requested conversion.
     #[error("tensor `{key}` has dtype {found:?}, expected {expected}")]
     DType {
@@ -118,6 +129,8 @@ impl LoadReport {
 #[derive(Clone, Default)]
 pub struct StateDict {
     tensors: BTreeMap<String, PackTensor>,
+    /// The file it was read from, for error messages.
+    origin: Option<PathBuf>,
 }
 
 impl std::fmt::Debug for StateDict {
@@ -134,7 +147,7 @@ impl StateDict {
         let tensors = store
             .get_all_tensors()
             .map_err(|e| WeightError::Read { path: path.to_path_buf(), message: e.to_string() })?;
-        Ok(Self { tensors: tensors.clone() })
+        Ok(Self { tensors: tensors.clone(), origin: Some(path.to_path_buf()) })
     }
 
     /// Reads a PyTorch `.pth` checkpoint (a bare `state_dict`, or one under `top_level_key`,
@@ -154,7 +167,7 @@ impl StateDict {
         let tensors = store
             .get_all_tensors()
             .map_err(|e| WeightError::Read { path: path.to_path_buf(), message: e.to_string() })?;
-        Ok(Self { tensors: tensors.clone() })
+        Ok(Self { tensors: tensors.clone(), origin: Some(path.to_path_buf()) })
     }
 
     /// Number of tensors.
@@ -191,7 +204,14 @@ impl StateDict {
             .iter()
             .filter_map(|(k, t)| k.strip_prefix(&p).map(|rest| (rest.to_string(), t.clone())))
             .collect();
-        StateDict { tensors }
+        StateDict { tensors, origin: self.origin.clone() }
+    }
+
+    /// The file it was read from, as error messages name it.
+    fn origin_name(&self) -> String {
+        self.origin
+            .as_ref()
+            .map_or_else(|| "an in-memory state dict".into(), |p| p.display().to_string())
     }
 
     fn get(&self, key: &str) -> Result<&PackTensor, WeightError> {
@@ -232,7 +252,22 @@ impl StateDict {
     ) -> Result<Tensor<D, Int>, WeightError> {
         let data = self.data(key)?;
         let data = match data.dtype() {
-            DType::I64 | DType::I32 | DType::U8 => data.convert::<i32>(),
+            DType::I64 => {
+                // checked first: Burn's cast panics on a value i32 cannot hold
+                let values = data.as_slice::<i64>().map_err(|e| WeightError::Apply {
+                    key: key.to_string(),
+                    message: format!("{e:?}"),
+                })?;
+                if let Some(&value) = values.iter().find(|v| i32::try_from(**v).is_err()) {
+                    return Err(WeightError::IntOutOfRange {
+                        key: key.to_string(),
+                        file: self.origin_name(),
+                        value,
+                    });
+                }
+                data.convert::<i32>()
+            }
+            DType::I32 | DType::U8 => data.convert::<i32>(),
             found => {
                 return Err(WeightError::DType { key: key.into(), expected: "I64/I32/U8", found });
             }
@@ -521,5 +556,37 @@ mod tests {
         assert!(is_norm_key("point_mlp_1.layer_3.1.bias"));
         assert!(!is_norm_key("x.residual_learning.0.conv_layers.0.weight"));
         assert!(!is_norm_key("node_self_LA.0.mlp.0.weight"));
+    }
+
+    /// Fuzz finding (`cfi2p-fuzz`, target `pth` seed #1 and `safetensors`): the fixture
+    /// `tiny_state_dict.pth` holds an I64 tensor with 2^33, and `int` went through Burn's
+    /// narrowing cast, which panics ("Element cannot be represented in the target type").
+    #[test]
+    fn an_i64_beyond_i32_is_an_error_naming_file_and_key() {
+        let dir = std::env::temp_dir().join(format!("cfi2p-weights-i64-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("big.safetensors");
+        let values: Vec<u8> = [7i64, 1 << 33].iter().flat_map(|v| v.to_le_bytes()).collect();
+        let view = safetensors::tensor::TensorView::new(safetensors::Dtype::I64, vec![2], &values)
+            .unwrap();
+        std::fs::write(&path, safetensors::serialize([("steps", view)], None).unwrap()).unwrap();
+        let dict = StateDict::from_safetensors(&path).unwrap();
+        let device = Device::flex();
+        let message = dict.int::<1>("steps", &device).unwrap_err().to_string();
+        assert!(
+            message.contains("big.safetensors")
+                && message.contains("`steps`")
+                && message.contains("8589934592"),
+            "{message}"
+        );
+        // in range it still converts
+        let small: Vec<u8> = [7i64, -3].iter().flat_map(|v| v.to_le_bytes()).collect();
+        let view =
+            safetensors::tensor::TensorView::new(safetensors::Dtype::I64, vec![2], &small).unwrap();
+        std::fs::write(&path, safetensors::serialize([("steps", view)], None).unwrap()).unwrap();
+        let dict = StateDict::from_safetensors(&path).unwrap();
+        let ints = dict.int::<1>("steps", &device).unwrap().into_data();
+        assert_eq!(ints.try_to_vec::<i32>().unwrap(), vec![7, -3]);
+        std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -1,6 +1,6 @@
 //! Pose-problem sets in the format of `shared/fixtures/pnp` (`problems.json` manifest +
 //! `problems.bin` point data), the result records written for them, and the per-group summary
-//! used by the `pnp` example and the solver acceptance test.
+//! used by `cfi2p-pnp` and the solver acceptance test.
 //!
 //! `problems.bin`, little-endian, per problem at `byte_offset`: world n×3 f32, pixels n×2 f32,
 //! inlier n u8 (1 = true match), zero padding to a multiple of 4 bytes.
@@ -25,6 +25,10 @@ pub enum ProblemSetError {
     #[error("{path}: problem {id}: {problem}")]
     Invalid { path: PathBuf, id: u64, problem: String },
 }
+
+/// Bytes of one correspondence in `problems.bin`: world xyz and pixel uv as f32, the inlier
+/// flag as u8.
+const BYTES_PER_POINT: usize = 12 + 8 + 1;
 
 #[derive(Debug, Deserialize)]
 struct Manifest {
@@ -110,15 +114,18 @@ pub fn load_problem_set(dir: &Path) -> Result<Vec<PnpProblem>, ProblemSetError> 
             Translation3::from(Vector3::from(p.t_gt)),
             UnitQuaternion::from_rotation_matrix(&Rotation3::from_matrix_unchecked(rotation)),
         );
-        let size = p.n * (12 + 8 + 1);
-        let data = bytes.get(p.byte_offset..p.byte_offset + size).ok_or_else(|| {
+        // checked: an `n` near usize::MAX / 21 wraps to a small size in release builds, and
+        // the points would then be read (and 2^60 of them reserved) past the data
+        let end = p.n.checked_mul(BYTES_PER_POINT).and_then(|size| p.byte_offset.checked_add(size));
+        let data = end.and_then(|end| bytes.get(p.byte_offset..end)).ok_or_else(|| {
             ProblemSetError::Invalid {
                 path: bin_path.clone(),
                 id: p.id,
                 problem: format!(
-                    "needs bytes {}..{}, file has {}",
+                    "n = {} points at byte {} need {} bytes, file has {}",
+                    p.n,
                     p.byte_offset,
-                    p.byte_offset + size,
+                    end.map_or_else(|| "more than 2^64".to_string(), |e| e.to_string()),
                     bytes.len()
                 ),
             }
@@ -338,6 +345,32 @@ mod tests {
         };
         let json = serde_json::to_string(&record).unwrap();
         assert_eq!(json, r#"{"id":96,"method":"default","ok":false,"time_ms":2.5}"#);
+    }
+
+    /// `n · 21` wrapped for `n = ⌈2^64 / 21⌉` (to 5 bytes), which the data then covered, and
+    /// the 2^60 points were reserved and read past the data: now an error naming the problem.
+    #[test]
+    fn a_point_count_that_overflows_is_an_error() {
+        let dir = std::env::temp_dir().join(format!("cfi2p-pnp-overflow-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let n = usize::MAX / BYTES_PER_POINT + 1;
+        assert!(n.wrapping_mul(BYTES_PER_POINT) < 64, "the count wraps to a few bytes");
+        let manifest = format!(
+            r#"{{"cameras": {{"c": {{"K": [[90, 0, 64], [0, 90, 20], [0, 0, 1]], "width": 128,
+            "height": 40}}}}, "problems": [{{"id": 3, "camera": "c", "n": {n}, "n_outliers": 0,
+            "outlier_ratio": 0, "R_gt": [1, 0, 0, 0, 1, 0, 0, 0, 1], "t_gt": [0, 0, 0],
+            "byte_offset": 0}}]}}"#
+        );
+        std::fs::write(dir.join("problems.json"), manifest).unwrap();
+        std::fs::write(dir.join("problems.bin"), [0u8; 64]).unwrap();
+        let message = load_problem_set(&dir).unwrap_err().to_string();
+        assert!(
+            message.contains("problems.bin")
+                && message.contains("problem 3")
+                && message.contains("2^64"),
+            "{message}"
+        );
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]
