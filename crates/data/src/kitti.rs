@@ -277,7 +277,7 @@ pub fn read_cloud_npy(path: &Path) -> Result<NpyCloud, DataError> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::npy::tests::npy_bytes;
+    use crate::npy::npy_bytes;
 
     #[test]
     fn default_splits_follow_the_reference() {

@@ -219,31 +219,31 @@ fn quoted_value(text: &str, key: &str) -> Result<String, String> {
     Ok(rest[open + 1..open + 1 + close].to_string())
 }
 
+/// An npy v1 file (for tests and fuzz seeds): the bytes the way NumPy lays it out (header padded to a multiple of 64).
+pub fn npy_bytes(descr: &str, fortran: bool, shape: &[usize], body: &[u8]) -> Vec<u8> {
+    let shape_text = match shape {
+        [n] => format!("({n},)"),
+        _ => {
+            format!("({})", shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", "))
+        }
+    };
+    let order = if fortran { "True" } else { "False" };
+    let mut header =
+        format!("{{'descr': '{descr}', 'fortran_order': {order}, 'shape': {shape_text}, }}");
+    while (10 + header.len() + 1) % 64 != 0 {
+        header.push(' ');
+    }
+    header.push('\n');
+    let mut out = b"\x93NUMPY\x01\x00".to_vec();
+    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
+    out.extend_from_slice(header.as_bytes());
+    out.extend_from_slice(body);
+    out
+}
+
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-
-    /// Builds an npy v1 file the way NumPy lays it out (header padded to a multiple of 64).
-    pub(crate) fn npy_bytes(descr: &str, fortran: bool, shape: &[usize], body: &[u8]) -> Vec<u8> {
-        let shape_text = match shape {
-            [n] => format!("({n},)"),
-            _ => {
-                format!("({})", shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", "))
-            }
-        };
-        let order = if fortran { "True" } else { "False" };
-        let mut header =
-            format!("{{'descr': '{descr}', 'fortran_order': {order}, 'shape': {shape_text}, }}");
-        while (10 + header.len() + 1) % 64 != 0 {
-            header.push(' ');
-        }
-        header.push('\n');
-        let mut out = b"\x93NUMPY\x01\x00".to_vec();
-        out.extend_from_slice(&(header.len() as u16).to_le_bytes());
-        out.extend_from_slice(header.as_bytes());
-        out.extend_from_slice(body);
-        out
-    }
 
     fn f32_body(values: &[f32]) -> Vec<u8> {
         values.iter().flat_map(|v| v.to_le_bytes()).collect()

@@ -114,7 +114,7 @@ fn read_image_any(path: &Path) -> Result<RgbImage, DataError> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::npy::tests::npy_bytes;
+    use crate::npy::npy_bytes;
     use crate::nuscenes::nuscenes_processing;
     use crate::{Mode, SeededDraws, process_frame};
 

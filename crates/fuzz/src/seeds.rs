@@ -52,24 +52,9 @@ pub fn files_with(dir: &Path, suffix: &str, limit: usize) -> Vec<PathBuf> {
     out
 }
 
-/// An npy v1 file as NumPy lays it out (header padded with spaces to a multiple of 64).
+/// An npy v1 file as NumPy lays it out.
 pub fn npy_file(descr: &str, fortran: bool, shape: &[usize], body: &[u8]) -> Vec<u8> {
-    let shape_text = match shape {
-        [n] => format!("({n},)"),
-        _ => format!("({})", shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")),
-    };
-    let order = if fortran { "True" } else { "False" };
-    let mut header =
-        format!("{{'descr': '{descr}', 'fortran_order': {order}, 'shape': {shape_text}, }}");
-    while (10 + header.len() + 1) % 64 != 0 {
-        header.push(' ');
-    }
-    header.push('\n');
-    let mut out = b"\x93NUMPY\x01\x00".to_vec();
-    out.extend_from_slice(&(header.len() as u16).to_le_bytes());
-    out.extend_from_slice(header.as_bytes());
-    out.extend_from_slice(body);
-    out
+    cfi2p_data::npy::npy_bytes(descr, fortran, shape, body)
 }
 
 /// A real npy file cut to a leading block of at most [`NPY_SEED_ELEMENTS`] elements, in the

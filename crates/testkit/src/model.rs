@@ -11,12 +11,11 @@ use cfi2p_model::fine::{FineI2PConfig, FineInput};
 
 use crate::parity_dir;
 
-/// Every float tensor of a module (parameters and BatchNorm statistics) by its dotted path,
-/// as bits: two modules are equal bit for bit iff these are. (Parameter ids are left out: a
-/// loaded module draws fresh ids for its running statistics.)
-pub fn float_bits<M: Module>(module: &M) -> Vec<(String, Vec<u32>)> {
+/// Every float tensor of a module (parameters and BatchNorm statistics): its dotted path,
+/// its parameter id and its values as bits.
+fn float_tensors<M: Module>(module: &M) -> Vec<(String, String, Vec<u32>)> {
     use burn::module::{ModuleVisitor, Param};
-    struct Collect(Vec<String>, Vec<(String, Vec<u32>)>);
+    struct Collect(Vec<String>, Vec<(String, String, Vec<u32>)>);
     impl ModuleVisitor for Collect {
         fn enter_module(&mut self, name: &str, _container_type: &str) {
             self.0.push(name.to_string());
@@ -26,12 +25,25 @@ pub fn float_bits<M: Module>(module: &M) -> Vec<(String, Vec<u32>)> {
         }
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
             let values = param.val().into_data().convert::<f32>().try_to_vec::<f32>().unwrap();
-            self.1.push((self.0.join("."), values.iter().map(|v| v.to_bits()).collect()));
+            let bits = values.iter().map(|v| v.to_bits()).collect();
+            self.1.push((self.0.join("."), param.id.val().to_string(), bits));
         }
     }
     let mut collect = Collect(Vec::new(), Vec::new());
     module.visit(&mut collect);
     collect.1
+}
+
+/// Every float tensor by its dotted path, as bits: two modules are equal bit for bit iff
+/// these are. (Parameter ids are left out: a loaded module draws fresh ids for its running
+/// statistics.)
+pub fn float_bits<M: Module>(module: &M) -> Vec<(String, Vec<u32>)> {
+    float_tensors(module).into_iter().map(|(path, _, bits)| (path, bits)).collect()
+}
+
+/// The dotted path of every float parameter by its id (optimiser records are keyed by id).
+pub fn param_paths<M: Module>(module: &M) -> BTreeMap<String, String> {
+    float_tensors(module).into_iter().map(|(path, id, _)| (id, path)).collect()
 }
 
 /// Reads one parity file, or `None` when the folder is missing.

@@ -5,11 +5,9 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use burn::module::{Module, ModuleVisitor, Param};
-use burn::prelude::*;
 use cfi2p_model::fine::{FineI2P, FineI2PConfig};
 use cfi2p_model::{Backend, CoarseI2P, CoarseI2PConfig};
-use cfi2p_testkit::model::float_bits;
+use cfi2p_testkit::model::{float_bits, param_paths};
 use cfi2p_train::checkpoint::{self, LAST, OPTIM_FILE};
 
 /// A stage's last checkpoint: its step, every float tensor of the model as bits (weights and
@@ -47,25 +45,6 @@ pub fn last_state(run: &Path, stage: &str) -> StageState {
         })
         .collect();
     StageState { step: pointer.step, weights, optimizer }
-}
-
-/// The dotted module path of every float parameter by its id.
-fn param_paths<M: Module>(module: &M) -> BTreeMap<String, String> {
-    struct Collect(Vec<String>, BTreeMap<String, String>);
-    impl ModuleVisitor for Collect {
-        fn enter_module(&mut self, name: &str, _container_type: &str) {
-            self.0.push(name.to_string());
-        }
-        fn exit_module(&mut self, _name: &str, _container_type: &str) {
-            self.0.pop();
-        }
-        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            self.1.insert(param.id.val().to_string(), self.0.join("."));
-        }
-    }
-    let mut collect = Collect(Vec::new(), BTreeMap::new());
-    module.visit(&mut collect);
-    collect.1
 }
 
 /// The optimiser file's tensors and scalars by name. Burn writes them in its hash map's order,
