@@ -277,6 +277,7 @@ fn evaluation_writes_the_tables_and_the_baselines() {
         max_pairs: Some(2),
         backend: Backend::Flex,
         quiet: true,
+        write_matches: true,
     };
     let (summary, pairs) = evaluate(config, &options).unwrap();
     assert_eq!(summary.metrics.pose.n_pairs, 2);
@@ -290,6 +291,27 @@ fn evaluation_writes_the_tables_and_the_baselines() {
         "rte_hist.png",
     ] {
         assert!(eval_dir.join(file).is_file(), "{file} missing");
+    }
+    // the per-pair matches: their truth is the projection of their points under the GT pose
+    for p in &pairs {
+        let path = eval_dir.join(format!("matches/{:04}.json", p.index));
+        let m: cfi2p_train::eval::PairMatches =
+            serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+        assert_eq!(m.pts3d.len(), p.num_correspondences);
+        assert_eq!(m.inliers.len(), p.pnp_inliers);
+        let [fx, fy, cx, cy] = m.intrinsics;
+        for (x, uv) in m.pts3d.iter().zip(&m.gt_pts2d) {
+            let r = &m.gt_pose;
+            let c: Vec<f64> = (0..3)
+                .map(|i| (0..3).map(|j| r[i][j] * x[j] as f64).sum::<f64>() + r[i][3])
+                .collect();
+            let (u, v) = (fx * c[0] / c[2] + cx, fy * c[1] / c[2] + cy);
+            // float32 points and pose: a pixel to ~1e-3
+            assert!(
+                (u - uv[0] as f64).abs() < 1e-2 && (v - uv[1] as f64).abs() < 1e-2,
+                "{u} {v} {uv:?}"
+            );
+        }
     }
     let csv = std::fs::read_to_string(eval_dir.join("pairs.csv")).unwrap();
     assert_eq!(csv.lines().count(), 3, "{csv}");
@@ -309,6 +331,43 @@ fn evaluation_writes_the_tables_and_the_baselines() {
         let (t, rte) = (pair.perturbation.translation_m, pair.no_motion.rte_m);
         assert!((t - rte).abs() < 1e-5, "{t} vs {rte}");
         assert!(pair.oracle.is_some() || pair.num_correspondences < 4, "{pair:?}");
+    }
+}
+
+#[test]
+fn refinement_reports_the_composed_pose_and_keeps_the_first_matches() {
+    let _turn = one_at_a_time();
+    let TrainedRun { config, out, run, .. } = trained_run();
+    let eval = |passes: usize, dir: &str| {
+        let mut config = config.clone();
+        config.evaluation.refine_passes = passes;
+        let options = EvalOptions {
+            checkpoint: Some(run.clone()),
+            out_dir: out.join(dir),
+            pnp: None,
+            max_pairs: Some(2),
+            backend: Backend::Flex,
+            quiet: true,
+            write_matches: true,
+        };
+        evaluate(&config, &options).unwrap().1
+    };
+    let (once, refined) = (eval(0, "eval-once"), eval(1, "eval-refined"));
+    for (a, b) in once.iter().zip(&refined) {
+        // the first pass is the same network on the same pair: same matches, same IR
+        assert_eq!(a.inlier_ratios, b.inlier_ratios);
+        let (ma, mb) = (a.matches.as_ref().unwrap(), b.matches.as_ref().unwrap());
+        assert_eq!((&ma.pts2d, &ma.pose), (&mb.pts2d, &mb.pose));
+        assert!(ma.refined_pose.is_none());
+        // the pair's errors are those of the refined pose
+        let Some(refined_pose) = mb.refined_pose else {
+            assert!(mb.pose.is_none() && b.errors.is_none());
+            continue;
+        };
+        let m = nalgebra::Matrix4::from_fn(|r, c| refined_pose[r][c]);
+        let g = nalgebra::Matrix4::from_fn(|r, c| mb.gt_pose[r][c]);
+        let rte = (m.fixed_view::<3, 1>(0, 3) - g.fixed_view::<3, 1>(0, 3)).norm();
+        assert!((rte - b.errors.unwrap().rte_m).abs() < 1e-9, "{rte} vs {:?}", b.errors);
     }
 }
 

@@ -465,6 +465,7 @@ mod tests {
     use super::*;
     use crate::draws::SeededDraws;
     use crate::{DatasetKind, SampleDraws};
+    use cfi2p_geometry::frames::Perturbed;
     use rand::{RngExt, SeedableRng};
 
     /// Fuzz finding (`cfi2p-fuzz --target experiment-toml --replay 0xabad30ac50becb84`): a
@@ -530,6 +531,33 @@ mod tests {
             node_candidates: 512,
             ..ProcessingConfig::kitti()
         }
+    }
+
+    #[test]
+    fn a_moved_cloud_keeps_its_camera_coordinates() {
+        let (frame, config) = (small_frame(), small_config());
+        let sample = process_frame(&frame, &config, Mode::Train, &mut SeededDraws::new(5)).unwrap();
+        let moved: Rigid3<Perturbed, Perturbed> = Rigid3::new(
+            cfi2p_geometry::transform::rotation_y(0.7),
+            nalgebra::Vector3::new(3.0, -0.5, 8.0),
+        );
+        let m = sample.with_cloud_moved(&moved);
+        // every point and node, mapped to the camera with its sample's GT, lands where it did
+        for (a, b) in sample
+            .pcd_points
+            .iter()
+            .chain(&sample.pcd_nodes)
+            .zip(m.pcd_points.iter().chain(&m.pcd_nodes))
+        {
+            let pa = sample.gt_pose.transform_point(&a.map(f64::from).into());
+            let pb = m.gt_pose.transform_point(&b.map(f64::from).into());
+            // float32 coordinates of points up to tens of metres away
+            assert!((pa - pb).norm() < 1e-4, "{pa} vs {pb}");
+        }
+        let back = m.gt_pose_f32.cast::<f64>() - m.gt_pose.to_matrix4();
+        assert!(back.abs().max() < 1e-5);
+        assert_eq!((&m.pcd_pixels, &m.pcd_masks), (&sample.pcd_pixels, &sample.pcd_masks));
+        assert_ne!(m.pcd_points, sample.pcd_points);
     }
 
     #[test]

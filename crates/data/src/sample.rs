@@ -90,4 +90,20 @@ impl Sample {
     pub fn num_in_picture(&self) -> usize {
         self.pcd_masks.iter().filter(|&&m| m).count()
     }
+
+    /// The same pair with its cloud and nodes moved rigidly by `moved` (old perturbed frame →
+    /// new perturbed frame) and the ground truth composed to match, `gt_pose · moved⁻¹`. The
+    /// camera-frame quantities (projections, depths, mask) and the point order stay as they
+    /// are: the points are the same, only their coordinates change. Test-time refinement
+    /// feeds the network the cloud moved by its own first estimate.
+    pub fn with_cloud_moved(&self, moved: &Rigid3<Perturbed, Perturbed>) -> Sample {
+        let gt_pose = self.gt_pose * moved.inverse();
+        Sample {
+            pcd_points: moved.transform_points_f32(&self.pcd_points),
+            pcd_nodes: moved.transform_points_f32(&self.pcd_nodes),
+            gt_pose,
+            gt_pose_f32: gt_pose.to_matrix4().cast::<f32>(),
+            ..self.clone()
+        }
+    }
 }

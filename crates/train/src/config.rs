@@ -324,7 +324,14 @@ pub struct EvaluationConfig {
     pub count_rule: CountRule,
     /// Success and inlier thresholds (τ_t, τ_r, τ_d, τ_m).
     pub thresholds: MetricThresholds,
+    /// Test-time refinement: after the pose, run the network again on the cloud moved by it
+    /// (a nearly aligned pair) and compose the two poses, this many times. 0 (the reference's
+    /// protocol) solves once. IR and FMR are always the first pass's matches.
+    pub refine_passes: usize,
 }
+
+/// More refinement passes than this is a typo, not a protocol (each pass is a full forward).
+pub const MAX_REFINE_PASSES: usize = 8;
 
 impl Default for EvaluationConfig {
     fn default() -> Self {
@@ -335,6 +342,7 @@ impl Default for EvaluationConfig {
             ransac_threshold_px: RansacParams::default().threshold_px,
             count_rule: CountRule::Code,
             thresholds: MetricThresholds::default(),
+            refine_passes: 0,
         }
     }
 }
@@ -465,6 +473,12 @@ impl ExperimentConfig {
             .ransac()
             .validate()
             .map_err(|e| format!("evaluation.ransac_threshold_px: {e}"))?;
+        if self.evaluation.refine_passes > MAX_REFINE_PASSES {
+            return Err(format!(
+                "evaluation.refine_passes = {} (at most {MAX_REFINE_PASSES})",
+                self.evaluation.refine_passes
+            ));
+        }
         for (name, stage) in
             [("train.coarse", &self.train.coarse), ("train.fine", &self.train.fine)]
         {
@@ -599,6 +613,17 @@ mod tests {
         assert_eq!(with("fine", "5").unwrap().train.fine.eval_every_steps, Some(5));
         assert!(with("fine", "0").unwrap_err().contains("eval_every_steps"));
         assert!(with("coarse", "5").unwrap_err().contains("[train.fine]"));
+    }
+
+    #[test]
+    fn refinement_defaults_to_the_reference_protocol_and_is_bounded() {
+        let c = ExperimentConfig::from_toml(MINIMAL).unwrap();
+        assert_eq!(c.evaluation.refine_passes, 0);
+        let text = format!("{MINIMAL}[evaluation]\nrefine_passes = 2\n");
+        assert_eq!(ExperimentConfig::from_toml(&text).unwrap().evaluation.refine_passes, 2);
+        let text = format!("{MINIMAL}[evaluation]\nrefine_passes = 100\n");
+        let e = ExperimentConfig::from_toml(&text).unwrap_err().to_string();
+        assert!(e.contains("refine_passes"), "{e}");
     }
 
     #[test]

@@ -61,6 +61,42 @@ pub struct PairResult {
     pub network_ms: f64,
     /// PnP, ms.
     pub pnp_ms: f64,
+    /// What PnP was given and found, written by `--write-matches`.
+    #[serde(skip)]
+    pub matches: Option<PairMatches>,
+}
+
+/// One pair's correspondences with their truth, for inspecting a failure
+/// (`matches/<index>.json`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PairMatches {
+    /// Sample id.
+    pub id: String,
+    /// `[fx, fy, cx, cy]` of the 1/4-scale grid the pixels are on.
+    pub intrinsics: [f64; 4],
+    /// Ground-truth pose, perturbed → camera, row-major 4×4.
+    pub gt_pose: [[f64; 4]; 4],
+    /// The pose PnP found from these matches, `None` when it failed.
+    pub pose: Option<[[f64; 4]; 4]>,
+    /// The pose after `[evaluation] refine_passes` (`None` without refinement), the one the
+    /// pair's errors are of.
+    pub refined_pose: Option<[[f64; 4]; 4]>,
+    /// 3-D points in the perturbed frame.
+    pub pts3d: Vec<[f32; 3]>,
+    /// Predicted pixels (1/4 scale).
+    pub pts2d: Vec<[f32; 2]>,
+    /// Ground-truth pixels of the same points.
+    pub gt_pts2d: Vec<[f32; 2]>,
+    /// Confidence of each match.
+    pub scores: Vec<f32>,
+    /// The coarse candidate (proxy–patch pair) each match came from.
+    pub candidates: Vec<usize>,
+    /// Indices of PnP's inliers.
+    pub inliers: Vec<usize>,
+}
+
+fn rows(m: &nalgebra::Matrix4<f64>) -> [[f64; 4]; 4] {
+    std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]))
 }
 
 /// Mean time per pair of each stage, ms (Table 3).
@@ -122,6 +158,8 @@ pub struct EvalOptions {
     pub backend: Backend,
     /// Print nothing.
     pub quiet: bool,
+    /// Also write each pair's correspondences, truth and inliers to `matches/<index>.json`.
+    pub write_matches: bool,
 }
 
 fn peak_rss_mib() -> Option<f64> {
@@ -182,7 +220,7 @@ fn evaluate_pair(
         .convert::<f32>()
         .try_to_vec::<f32>()
         .expect("floats");
-    let network_ms = t1.elapsed().as_secs_f64() * 1e3;
+    let mut network_ms = t1.elapsed().as_secs_f64() * 1e3;
     let pred: Vec<[f64; 2]> = ex.pts2d.iter().map(|p| [p[0] as f64, p[1] as f64]).collect();
     let gt: Vec<[f64; 2]> = ex
         .corr_cand
@@ -198,27 +236,60 @@ fn evaluate_pair(
         .collect::<std::result::Result<Vec<_>, _>>()?;
     let t2 = Instant::now();
     let solved = solve_pnp_ransac_f32(&ex.pts3d, &ex.pts2d, &sample.intrinsics, ransac);
-    let pnp_ms = t2.elapsed().as_secs_f64() * 1e3;
-    let (errors, pnp_error, pnp_inliers) = match solved {
-        Ok(sol) => {
-            let pose: Rigid3<Perturbed, Camera> = Rigid3::from_isometry(sol.pose);
-            (Some(pose_errors(&pose, &sample.gt_pose)), None, sol.inliers.len())
-        }
-        Err(e) => (None, Some(e.to_string()), 0),
+    let mut pnp_ms = t2.elapsed().as_secs_f64() * 1e3;
+    let (mut pose, pnp_error, inliers) = match solved {
+        Ok(sol) => (Some(Rigid3::<Perturbed, Camera>::from_isometry(sol.pose)), None, sol.inliers),
+        Err(e) => (None, Some(e.to_string()), Vec::new()),
     };
+    let first_pose = pose;
+    // test-time refinement: the network again on the cloud moved by the estimate (a nearly
+    // aligned pair; whether that helps depends on the model, see the README); a pass that finds
+    // no pose keeps the previous one
+    for _ in 0..config.evaluation.refine_passes {
+        let Some(current) = pose else { break };
+        let moved: Rigid3<Perturbed, Perturbed> = current.reframe();
+        let t = Instant::now();
+        let refined = sample.with_cloud_moved(&moved);
+        let batch = batcher(config)?.try_batch(vec![refined], device)?;
+        let (_, ex) = model.correspondences(batch.input, rule, seed);
+        let t_pnp = Instant::now();
+        if let Ok(sol) = solve_pnp_ransac_f32(&ex.pts3d, &ex.pts2d, &sample.intrinsics, ransac) {
+            pose = Some(Rigid3::<Perturbed, Camera>::from_isometry(sol.pose) * moved);
+        }
+        pnp_ms += t_pnp.elapsed().as_secs_f64() * 1e3;
+        network_ms += (t_pnp - t).as_secs_f64() * 1e3;
+    }
+    let errors = pose.as_ref().map(|p| pose_errors(p, &sample.gt_pose));
     let success = errors.as_ref().is_some_and(|e| is_success(e, thresholds));
     let oracle_seed =
         cfi2p_data::dataset::sample_seed(config.train.seed ^ ORACLE_SALT, None, index);
     let oracle = baselines::oracle(&sample, ex.pts3d.len(), ransac, oracle_seed).ok();
     let id = &sample.id;
+    let id = format!("{}/{}/{}", id.sequence, id.frame, id.camera);
+    let k = &sample.intrinsics;
+    let matches = PairMatches {
+        id: id.clone(),
+        intrinsics: [k.fx, k.fy, k.cx, k.cy],
+        gt_pose: rows(&sample.gt_pose.to_matrix4()),
+        pose: first_pose.map(|p| rows(&p.to_matrix4())),
+        refined_pose: pose
+            .filter(|_| config.evaluation.refine_passes > 0)
+            .map(|p| rows(&p.to_matrix4())),
+        pts3d: ex.pts3d.clone(),
+        pts2d: ex.pts2d.clone(),
+        gt_pts2d: gt.iter().map(|p| [p[0] as f32, p[1] as f32]).collect(),
+        scores: ex.scores.clone(),
+        candidates: ex.corr_cand.clone(),
+        inliers: inliers.clone(),
+    };
     Ok(PairResult {
         index,
-        id: format!("{}/{}/{}", id.sequence, id.frame, id.camera),
+        id,
         num_correspondences: ex.pts3d.len(),
         inlier_ratios,
         errors,
         pnp_error,
-        pnp_inliers,
+        pnp_inliers: inliers.len(),
         success,
         perturbation: PerturbationSize::of(&sample),
         no_motion: baselines::no_motion(&sample.gt_pose),
@@ -226,6 +297,7 @@ fn evaluate_pair(
         data_ms,
         network_ms,
         pnp_ms,
+        matches: Some(matches),
     })
 }
 
@@ -254,6 +326,9 @@ pub fn evaluate(
     let (mut summary, pairs) = evaluate_model(&model, config, &run, &device)?;
     summary.checkpoint = options.checkpoint.clone();
     write_outputs(&options.out_dir, &summary, &pairs, &config.evaluation.thresholds)?;
+    if options.write_matches {
+        write_matches(&options.out_dir.join("matches"), &pairs)?;
+    }
     if !options.quiet {
         println!("{}", tables(&summary));
     }
@@ -413,6 +488,17 @@ pub fn tables(s: &EvalSummary) -> String {
         s.peak_rss_mib.map_or("—".into(), |v| format!("{v:.0}"))
     );
     t
+}
+
+fn write_matches(dir: &Path, pairs: &[PairResult]) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| TrainError::io(dir, e))?;
+    for p in pairs {
+        if let Some(m) = &p.matches {
+            let json = serde_json::to_vec(m).expect("matches serialise");
+            checkpoint::write_atomic(&dir.join(format!("{:04}.json", p.index)), &json)?;
+        }
+    }
+    Ok(())
 }
 
 fn write_outputs(
@@ -596,6 +682,7 @@ mod tests {
             max_pairs: Some(0),
             backend: Backend::Flex,
             quiet: true,
+            write_matches: false,
         };
         let err = evaluate(&config, &options).unwrap_err().to_string();
         assert!(err.contains("test-tiny.toml/eval") && err.contains("Not a directory"), "{err}");

@@ -1,4 +1,4 @@
-//! `cfi2p-eval --config FILE --checkpoint CKPT [--out DIR] [--pnp default|epnp5]`: the paper's
+//! `cfi2p-eval --config FILE --checkpoint CKPT [--out DIR] [--pnp default|epnp5] [--write-matches]`: the paper's
 //! tables on the deterministic test split, `summary.json`, `pairs.csv` and curve PNGs.
 
 use std::path::PathBuf;
@@ -33,6 +33,10 @@ struct Args {
     /// Evaluate at most this many pairs.
     #[arg(long)]
     max_pairs: Option<usize>,
+    /// Also write each pair's correspondences, their ground truth and PnP's inliers to
+    /// `OUT/matches/<index>.json` (for inspecting failures).
+    #[arg(long)]
+    write_matches: bool,
     /// Compute backend.
     #[arg(long, default_value = "flex")]
     backend: Backend,
@@ -58,6 +62,7 @@ fn run() -> anyhow::Result<()> {
         max_pairs: args.max_pairs,
         backend: args.backend,
         quiet: false,
+        write_matches: args.write_matches,
     };
     evaluate(&config, &options)?;
     println!("wrote {}", out.display());

@@ -72,6 +72,7 @@ fn run() -> anyhow::Result<()> {
             max_pairs: None,
             backend: args.backend,
             quiet: false,
+            write_matches: false,
         };
         evaluate(&config, &options)?;
         println!("evaluation: {}", run.join("eval").display());
