@@ -19,22 +19,32 @@ pub enum Backend {
     Ndarray,
     /// GPU through wgpu (cargo feature `wgpu`).
     Wgpu,
+    /// NVIDIA GPU through CubeCL's CUDA runtime (cargo feature `cuda`), device 0.
+    Cuda,
 }
 
 /// Errors of [`Backend`] parsing and device creation.
 #[derive(Debug, thiserror::Error, PartialEq, Eq)]
 pub enum BackendError {
-    /// The name is not one of `flex`, `ndarray`, `wgpu`.
-    #[error("unknown backend `{0}` (expected one of: flex, ndarray, wgpu)")]
+    /// The name is not one of `flex`, `ndarray`, `wgpu`, `cuda`.
+    #[error("unknown backend `{0}` (expected one of: flex, ndarray, wgpu, cuda)")]
     Unknown(String),
     /// The backend exists but its cargo feature was not compiled in.
     #[error("backend `{0}` is not compiled in (enable the cfi2p-model cargo feature `{0}`)")]
     NotCompiled(Backend),
+    /// The backend is compiled in but its device cannot run (no GPU, no driver).
+    #[error("backend `{backend}` is compiled in but its device does not work here: {reason}")]
+    Unavailable {
+        /// The backend.
+        backend: Backend,
+        /// What the runtime said.
+        reason: String,
+    },
 }
 
 impl Backend {
     /// All backends, in `--help` order.
-    pub const ALL: [Backend; 3] = [Backend::Flex, Backend::Ndarray, Backend::Wgpu];
+    pub const ALL: [Backend; 4] = [Backend::Flex, Backend::Ndarray, Backend::Wgpu, Backend::Cuda];
 
     /// The lowercase name used on the command line and in configs.
     pub fn name(self) -> &'static str {
@@ -42,6 +52,7 @@ impl Backend {
             Backend::Flex => "flex",
             Backend::Ndarray => "ndarray",
             Backend::Wgpu => "wgpu",
+            Backend::Cuda => "cuda",
         }
     }
 
@@ -51,11 +62,24 @@ impl Backend {
             Backend::Flex => cfg!(feature = "flex"),
             Backend::Ndarray => cfg!(feature = "ndarray"),
             Backend::Wgpu => cfg!(feature = "wgpu"),
+            Backend::Cuda => cfg!(feature = "cuda"),
         }
     }
 
     /// Creates this backend's device (without autodiff; call `.autodiff()` on it to train).
+    ///
+    /// A GPU device is probed with one tiny upload and read-back, so a machine without the GPU
+    /// or its driver gets [`BackendError::Unavailable`] here rather than a panic deep inside
+    /// the first layer.
     pub fn device(self) -> Result<Device, BackendError> {
+        let device = self.create()?;
+        if matches!(self, Backend::Wgpu | Backend::Cuda) {
+            probe(&device).map_err(|reason| BackendError::Unavailable { backend: self, reason })?;
+        }
+        Ok(device)
+    }
+
+    fn create(self) -> Result<Device, BackendError> {
         match self {
             #[cfg(feature = "flex")]
             Backend::Flex => Ok(Device::flex()),
@@ -65,9 +89,34 @@ impl Backend {
             Backend::Ndarray => Ok(Device::ndarray()),
             #[cfg(feature = "wgpu")]
             Backend::Wgpu => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
+            #[cfg(feature = "cuda")]
+            Backend::Cuda => Ok(Device::cuda(0usize)),
             #[allow(unreachable_patterns)]
             other => Err(BackendError::NotCompiled(other)),
         }
+    }
+}
+
+/// One upload and read-back on `device`; the runtime's panic (no adapter, no `libcuda`) as text.
+fn probe(device: &Device) -> Result<(), String> {
+    let device = device.clone();
+    // the runtimes report a missing device by panicking; keep that message off stderr, since
+    // the caller reports it as an error
+    let hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(|_| {}));
+    let result = std::panic::catch_unwind(move || {
+        burn::tensor::Tensor::<1>::from_floats([1.0, 2.0], &device).into_data().try_to_vec::<f32>()
+    });
+    std::panic::set_hook(hook);
+    match result {
+        Ok(Ok(values)) if values == [1.0, 2.0] => Ok(()),
+        Ok(Ok(values)) => Err(format!("a read-back gave {values:?} instead of [1, 2]")),
+        Ok(Err(e)) => Err(format!("{e:?}")),
+        Err(panic) => Err(panic
+            .downcast_ref::<String>()
+            .cloned()
+            .or_else(|| panic.downcast_ref::<&str>().map(|s| (*s).to_string()))
+            .unwrap_or_else(|| "the runtime panicked".into())),
     }
 }
 
@@ -99,7 +148,8 @@ mod tests {
             assert_eq!(b.to_string(), b.name());
         }
         assert_eq!(" FLEX ".parse::<Backend>(), Ok(Backend::Flex));
-        assert_eq!("cuda".parse::<Backend>(), Err(BackendError::Unknown("cuda".into())));
+        assert_eq!("cuda".parse::<Backend>(), Ok(Backend::Cuda));
+        assert_eq!("rocm".parse::<Backend>(), Err(BackendError::Unknown("rocm".into())));
     }
 
     #[test]
@@ -115,6 +165,12 @@ mod tests {
         for b in Backend::ALL {
             match b.device() {
                 Ok(_) => assert!(b.is_compiled()),
+                // a GPU backend compiled in, on a machine without its device
+                Err(BackendError::Unavailable { backend, reason }) => {
+                    assert!(b.is_compiled() && matches!(b, Backend::Wgpu | Backend::Cuda));
+                    assert_eq!(backend, b);
+                    assert!(!reason.is_empty());
+                }
                 Err(e) => {
                     assert!(!b.is_compiled());
                     assert_eq!(e, BackendError::NotCompiled(b));
