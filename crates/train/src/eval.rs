@@ -19,7 +19,7 @@ use cfi2p_geometry::metrics::{
 use cfi2p_geometry::pnp::RansacParams;
 use cfi2p_geometry::pnp::ransac::solve_pnp_ransac_f32;
 use cfi2p_model::Backend;
-use cfi2p_model::fine::{CountRule, FineI2P, FineI2PConfig};
+use cfi2p_model::fine::{FineI2P, FineI2PConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::baselines::{self, PerturbationSize};
@@ -61,7 +61,7 @@ pub struct PairResult {
     pub network_ms: f64,
     /// PnP, ms.
     pub pnp_ms: f64,
-    /// What PnP was given and found, written by `--write-matches`.
+    /// What PnP was given and found, kept with `EvalRun::keep_matches` (`--write-matches`).
     #[serde(skip)]
     pub matches: Option<PairMatches>,
 }
@@ -194,6 +194,44 @@ pub fn load_fine(
 /// Salt of the oracle's point draws (apart from the model's sampling seeds).
 const ORACLE_SALT: u64 = 0x0ac1e;
 
+/// The outcome of [`refine`].
+pub(crate) struct Refined<A> {
+    /// The pose after every pass.
+    pub(crate) pose: Rigid3<A, Camera>,
+    /// Network and PnP time of the passes, ms.
+    pub(crate) network_ms: f64,
+    pub(crate) pnp_ms: f64,
+}
+
+/// `[evaluation] refine_passes` of test-time refinement, for `cfi2p-eval` and `cfi2p-register`:
+/// the network again on `sample`'s cloud moved by the current pose (a nearly aligned pair;
+/// whether that helps depends on the model, see the README), the new pose composed with it. A
+/// pass that finds no pose keeps the previous one. `A` is the frame of `sample`'s cloud.
+pub(crate) fn refine<A>(
+    model: &FineI2P,
+    config: &ExperimentConfig,
+    sample: &cfi2p_data::Sample,
+    device: &Device,
+    ransac: &RansacParams,
+    seed: u64,
+    first: Rigid3<A, Camera>,
+) -> Result<Refined<A>> {
+    let mut refined = Refined { pose: first, network_ms: 0.0, pnp_ms: 0.0 };
+    for _ in 0..config.evaluation.refine_passes {
+        let moved: Rigid3<Perturbed, Perturbed> = refined.pose.reframe();
+        let t = Instant::now();
+        let batch = batcher(config)?.try_batch(vec![sample.with_cloud_moved(&moved)], device)?;
+        let (_, ex) = model.correspondences(batch.input, config.evaluation.count_rule, seed);
+        let t_pnp = Instant::now();
+        if let Ok(sol) = solve_pnp_ransac_f32(&ex.pts3d, &ex.pts2d, &sample.intrinsics, ransac) {
+            refined.pose = Rigid3::<A, Camera>::from_isometry(sol.pose) * moved.reframe::<A, A>();
+        }
+        refined.pnp_ms += t_pnp.elapsed().as_secs_f64() * 1e3;
+        refined.network_ms += (t_pnp - t).as_secs_f64() * 1e3;
+    }
+    Ok(refined)
+}
+
 /// Evaluates one pair with an evaluation-mode model.
 fn evaluate_pair(
     model: &FineI2P,
@@ -202,8 +240,9 @@ fn evaluate_pair(
     index: usize,
     device: &Device,
     ransac: &RansacParams,
-    rule: CountRule,
+    keep_matches: bool,
 ) -> Result<PairResult> {
+    let rule = config.evaluation.count_rule;
     let t0 = Instant::now();
     let sample = dataset.get(index, 0).map_err(TrainError::Data)?;
     let batch = batcher(config)?.try_batch(vec![sample.clone()], device)?;
@@ -242,22 +281,11 @@ fn evaluate_pair(
         Err(e) => (None, Some(e.to_string()), Vec::new()),
     };
     let first_pose = pose;
-    // test-time refinement: the network again on the cloud moved by the estimate (a nearly
-    // aligned pair; whether that helps depends on the model, see the README); a pass that finds
-    // no pose keeps the previous one
-    for _ in 0..config.evaluation.refine_passes {
-        let Some(current) = pose else { break };
-        let moved: Rigid3<Perturbed, Perturbed> = current.reframe();
-        let t = Instant::now();
-        let refined = sample.with_cloud_moved(&moved);
-        let batch = batcher(config)?.try_batch(vec![refined], device)?;
-        let (_, ex) = model.correspondences(batch.input, rule, seed);
-        let t_pnp = Instant::now();
-        if let Ok(sol) = solve_pnp_ransac_f32(&ex.pts3d, &ex.pts2d, &sample.intrinsics, ransac) {
-            pose = Some(Rigid3::<Perturbed, Camera>::from_isometry(sol.pose) * moved);
-        }
-        pnp_ms += t_pnp.elapsed().as_secs_f64() * 1e3;
-        network_ms += (t_pnp - t).as_secs_f64() * 1e3;
+    if let Some(first) = first_pose {
+        let refined = refine(model, config, &sample, device, ransac, seed, first)?;
+        pose = Some(refined.pose);
+        network_ms += refined.network_ms;
+        pnp_ms += refined.pnp_ms;
     }
     let errors = pose.as_ref().map(|p| pose_errors(p, &sample.gt_pose));
     let success = errors.as_ref().is_some_and(|e| is_success(e, thresholds));
@@ -267,7 +295,7 @@ fn evaluate_pair(
     let id = &sample.id;
     let id = format!("{}/{}/{}", id.sequence, id.frame, id.camera);
     let k = &sample.intrinsics;
-    let matches = PairMatches {
+    let matches = keep_matches.then(|| PairMatches {
         id: id.clone(),
         intrinsics: [k.fx, k.fy, k.cx, k.cy],
         gt_pose: rows(&sample.gt_pose.to_matrix4()),
@@ -281,7 +309,7 @@ fn evaluate_pair(
         scores: ex.scores.clone(),
         candidates: ex.corr_cand.clone(),
         inliers: inliers.clone(),
-    };
+    });
     Ok(PairResult {
         index,
         id,
@@ -297,7 +325,7 @@ fn evaluate_pair(
         data_ms,
         network_ms,
         pnp_ms,
-        matches: Some(matches),
+        matches,
     })
 }
 
@@ -321,8 +349,14 @@ pub fn evaluate(
     if let Some(method) = options.pnp {
         ransac.method = method;
     }
-    let run =
-        EvalRun { dataset: &dataset, n, ransac, backend: options.backend, quiet: options.quiet };
+    let run = EvalRun {
+        dataset: &dataset,
+        n,
+        ransac,
+        backend: options.backend,
+        quiet: options.quiet,
+        keep_matches: options.write_matches,
+    };
     let (mut summary, pairs) = evaluate_model(&model, config, &run, &device)?;
     summary.checkpoint = options.checkpoint.clone();
     write_outputs(&options.out_dir, &summary, &pairs, &config.evaluation.thresholds)?;
@@ -348,6 +382,8 @@ pub struct EvalRun<'a> {
     pub backend: Backend,
     /// Print nothing.
     pub quiet: bool,
+    /// Keep each pair's [`PairMatches`] in its result.
+    pub keep_matches: bool,
 }
 
 /// The test protocol on the first `run.n` pairs of `run.dataset` with an evaluation-mode model:
@@ -373,7 +409,7 @@ pub fn evaluate_model(
             index,
             device,
             &run.ransac,
-            config.evaluation.count_rule,
+            run.keep_matches,
         )?;
         if !run.quiet {
             println!(

@@ -12,7 +12,7 @@ use cfi2p_data::nuscenes::read_pcd_bin;
 use cfi2p_data::perturb::PerturbationConfig;
 use cfi2p_data::{CameraFrame, DatasetKind, Mode, RgbImage, SampleId, SeededDraws, process_frame};
 use cfi2p_geometry::Rigid3;
-use cfi2p_geometry::frames::{Camera, Lidar, Perturbed};
+use cfi2p_geometry::frames::{Camera, Lidar};
 use cfi2p_geometry::metrics::{PoseErrors, pose_errors};
 use cfi2p_geometry::pnp::ransac::solve_pnp_ransac_f32;
 use nalgebra::{Matrix3, Point3};
@@ -144,35 +144,18 @@ pub fn register(
         model.correspondences(batch.input, config.evaluation.count_rule, config.data.seed);
     let network_ms = t1.elapsed().as_secs_f64() * 1e3;
     let t2 = Instant::now();
+    let ransac = config.evaluation.ransac();
     let solved =
-        solve_pnp_ransac_f32(&ex.pts3d, &ex.pts2d, &sample.intrinsics, &config.evaluation.ransac())
-            .map_err(|e| {
-                TrainError::Other(format!(
-                    "{} ↔ {}: no pose: {e}",
-                    image.display(),
-                    cloud.display()
-                ))
-            })?;
-    let mut pnp_ms = t2.elapsed().as_secs_f64() * 1e3;
+        solve_pnp_ransac_f32(&ex.pts3d, &ex.pts2d, &sample.intrinsics, &ransac).map_err(|e| {
+            TrainError::Other(format!("{} ↔ {}: no pose: {e}", image.display(), cloud.display()))
+        })?;
+    let pnp_ms = t2.elapsed().as_secs_f64() * 1e3;
     // the network's cloud is in the prior's camera frame: PnP refines that frame into the camera
-    let mut refinement: Rigid3<Camera, Camera> = Rigid3::from_isometry(solved.pose);
-    let mut network_ms = network_ms;
-    // `[evaluation] refine_passes`, as in cfi2p-eval: the network again on the cloud moved by
-    // the estimate; a pass without a pose keeps the previous one
-    for _ in 0..config.evaluation.refine_passes {
-        let moved: Rigid3<Perturbed, Perturbed> = refinement.reframe();
-        let t = Instant::now();
-        let batch = batcher(config)?.try_batch(vec![sample.with_cloud_moved(&moved)], &device)?;
-        let (_, ex) =
-            model.correspondences(batch.input, config.evaluation.count_rule, config.data.seed);
-        let t_pnp = Instant::now();
-        network_ms += (t_pnp - t).as_secs_f64() * 1e3;
-        let ransac = config.evaluation.ransac();
-        if let Ok(sol) = solve_pnp_ransac_f32(&ex.pts3d, &ex.pts2d, &sample.intrinsics, &ransac) {
-            refinement = Rigid3::<Camera, Camera>::from_isometry(sol.pose) * refinement;
-        }
-        pnp_ms += t_pnp.elapsed().as_secs_f64() * 1e3;
-    }
+    let first: Rigid3<Camera, Camera> = Rigid3::from_isometry(solved.pose);
+    let refined =
+        crate::eval::refine(model, config, &sample, &device, &ransac, config.data.seed, first)?;
+    let refinement = refined.pose;
+    let (network_ms, pnp_ms) = (network_ms + refined.network_ms, pnp_ms + refined.pnp_ms);
     let pose: Rigid3<Lidar, Camera> = refinement * prior;
     let m = pose.to_matrix4();
     let result = RegistrationResult {

@@ -608,6 +608,7 @@ impl<'a> StageRun<'a> {
             ransac: evaluation.ransac(),
             backend: self.backend,
             quiet: true,
+            keep_matches: false,
         };
         let inner = self.device.clone().inner();
         let (summary, _) = evaluate_model(&fine.valid(), self.config, &run, &inner)?;
