@@ -4,8 +4,8 @@
 //! (every [`LOG_EVERY_STEPS`] steps and at every validation). Curves use plotters with the Hack
 //! font embedded by `epaint_default_fonts`, so no system font is needed.
 
-use std::fs::OpenOptions;
-use std::io::{IsTerminal, Write};
+use std::fs::{File, OpenOptions};
+use std::io::{IsTerminal, Read, Seek, SeekFrom, Write};
 use std::path::Path;
 use std::sync::Once;
 use std::time::Instant;
@@ -73,14 +73,40 @@ pub struct RegistrationRecord {
 }
 
 /// Appends a line to a JSON-lines file.
-fn append_line<T: Serialize>(path: &Path, record: &T) -> Result<()> {
-    let mut f = OpenOptions::new()
-        .create(true)
-        .append(true)
-        .open(path)
-        .map_err(|e| TrainError::io(path, e))?;
-    let line = serde_json::to_string(record).expect("record serialises");
-    writeln!(f, "{line}").map_err(|e| TrainError::io(path, e))
+fn append_line<T: Serialize + serde::de::DeserializeOwned>(path: &Path, record: &T) -> Result<()> {
+    let io = |e| TrainError::io(path, e);
+    let mut f = OpenOptions::new().create(true).read(true).append(true).open(path).map_err(io)?;
+    repair_torn_tail::<T>(&mut f).map_err(io)?;
+    let mut line = serde_json::to_string(record).expect("record serialises");
+    line.push('\n');
+    // one write of a few hundred bytes: a kill lands before or after it, not between the
+    // record and its newline (`writeln!` writes them separately)
+    f.write_all(line.as_bytes()).map_err(io)
+}
+
+/// A run killed inside a write may leave the last line without its newline, and the resumed
+/// run's first record would then share its line. A whole record there gets its newline; a
+/// partial one (a torn write) is cut, as it cannot be read back anyway.
+fn repair_torn_tail<T: serde::de::DeserializeOwned>(f: &mut File) -> std::io::Result<()> {
+    if f.metadata()?.len() == 0 {
+        return Ok(());
+    }
+    let mut last = [0u8];
+    f.seek(SeekFrom::End(-1))?;
+    f.read_exact(&mut last)?;
+    if last[0] == b'\n' {
+        return Ok(());
+    }
+    // rare (once per kill), and the file holds one short line per step
+    let mut text = Vec::new();
+    f.seek(SeekFrom::Start(0))?;
+    f.read_to_end(&mut text)?;
+    let start = text.iter().rposition(|&b| b == b'\n').map_or(0, |i| i + 1);
+    if serde_json::from_slice::<T>(&text[start..]).is_ok() {
+        f.write_all(b"\n")
+    } else {
+        f.set_len(start as u64)
+    }
 }
 
 /// Appends a registration record.
@@ -395,6 +421,43 @@ fn draw_registration(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_append_after_a_kill_mid_write_keeps_every_whole_record() {
+        let dir = std::env::temp_dir().join(format!("cfi2p-torn-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("metrics.jsonl");
+        let rec = |step| MetricRecord {
+            stage: "coarse".into(),
+            step,
+            epoch: 0,
+            kind: "train".into(),
+            loss: Some(1.0),
+            lr: Some(1e-3),
+            samples_per_s: None,
+            candidates: None,
+            note: None,
+        };
+        let line = |step| serde_json::to_string(&rec(step)).unwrap();
+        // killed between a whole record and its newline: the record stays
+        std::fs::write(&path, format!("{}\n{}", line(1), line(2))).unwrap();
+        append_jsonl(&path, &rec(3)).unwrap();
+        let steps = |p: &Path| read_jsonl(p).unwrap().iter().map(|r| r.step).collect::<Vec<_>>();
+        assert_eq!(steps(&path), vec![1, 2, 3]);
+        // killed inside a record: the fragment is cut, the records before it stay
+        let torn = line(2);
+        std::fs::write(&path, format!("{}\n{}", line(1), &torn[..torn.len() / 2])).unwrap();
+        append_jsonl(&path, &rec(3)).unwrap();
+        assert_eq!(steps(&path), vec![1, 3]);
+        // a file that is only a fragment, and a fresh one
+        std::fs::write(&path, &torn[..5]).unwrap();
+        append_jsonl(&path, &rec(4)).unwrap();
+        assert_eq!(steps(&path), vec![4]);
+        std::fs::remove_file(&path).unwrap();
+        append_jsonl(&path, &rec(5)).unwrap();
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), format!("{}\n", line(5)));
+        std::fs::remove_dir_all(&dir).ok();
+    }
 
     #[test]
     fn jsonl_round_trip_keeps_the_last_line_per_step_and_plots() {
