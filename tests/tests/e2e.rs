@@ -11,6 +11,7 @@ use cfi2p_geometry::frames::{Camera, Lidar};
 use cfi2p_model::Backend;
 use cfi2p_train::ExperimentConfig;
 use cfi2p_train::checkpoint;
+use cfi2p_train::config::RefineSelect;
 use cfi2p_train::eval::{EvalOptions, evaluate};
 use cfi2p_train::trainer::{StageOutcome, TrainOptions, create_run, train_coarse, train_fine};
 
@@ -338,9 +339,10 @@ fn evaluation_writes_the_tables_and_the_baselines() {
 fn refinement_reports_the_composed_pose_and_keeps_the_first_matches() {
     let _turn = one_at_a_time();
     let TrainedRun { config, out, run, .. } = trained_run();
-    let eval = |passes: usize, dir: &str| {
+    let eval_with = |passes: usize, select: RefineSelect, dir: &str| {
         let mut config = config.clone();
         config.evaluation.refine_passes = passes;
+        config.evaluation.refine_select = select;
         let options = EvalOptions {
             checkpoint: Some(run.clone()),
             out_dir: out.join(dir),
@@ -352,8 +354,23 @@ fn refinement_reports_the_composed_pose_and_keeps_the_first_matches() {
         };
         evaluate(&config, &options).unwrap().1
     };
-    let (once, refined) = (eval(0, "eval-once"), eval(1, "eval-refined"));
-    for (a, b) in once.iter().zip(&refined) {
+    let once = eval_with(0, RefineSelect::Consensus, "eval-once");
+    let refined = eval_with(2, RefineSelect::Consensus, "eval-refined");
+    let last = eval_with(2, RefineSelect::Last, "eval-last");
+    for ((a, b), c) in once.iter().zip(&refined).zip(&last) {
+        assert_eq!(a.refine_pass, 0);
+        // consensus may keep any of the three poses; the first is kept as it was
+        assert!(b.refine_pass <= 2, "{b:?}");
+        let (mb, mc) = (b.matches.as_ref().unwrap(), c.matches.as_ref().unwrap());
+        if b.refine_pass == 0 {
+            assert_eq!(mb.refined_pose, mb.pose);
+        }
+        // `last` returns the last pass's pose: the same passes, so the same pose as consensus
+        // whenever consensus chose the last
+        assert!(mc.pose.is_none() || c.refine_pass == 2, "{c:?}");
+        if b.refine_pass == 2 {
+            assert_eq!(mb.refined_pose, mc.refined_pose);
+        }
         // the first pass is the same network on the same pair: same matches, same IR
         assert_eq!(a.inlier_ratios, b.inlier_ratios);
         let (ma, mb) = (a.matches.as_ref().unwrap(), b.matches.as_ref().unwrap());

@@ -328,6 +328,21 @@ pub struct EvaluationConfig {
     /// (a nearly aligned pair) and compose the two poses, this many times. 0 (the reference's
     /// protocol) solves once. IR and FMR are always the first pass's matches.
     pub refine_passes: usize,
+    /// Which of the poses (the first and each pass's) refinement returns.
+    pub refine_select: RefineSelect,
+}
+
+/// `[evaluation] refine_select`: the pose test-time refinement returns.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RefineSelect {
+    /// The pose, among the first and every pass's, that reprojects the most of all passes'
+    /// matches (each pass's cloud mapped back) within the RANSAC threshold; ties keep the
+    /// earlier pose. A pass that goes astray is outvoted by the matches of the others.
+    #[default]
+    Consensus,
+    /// The last pass's pose, whatever its support.
+    Last,
 }
 
 /// More refinement passes than this is a typo, not a protocol (each pass is a full forward).
@@ -343,6 +358,7 @@ impl Default for EvaluationConfig {
             count_rule: CountRule::Code,
             thresholds: MetricThresholds::default(),
             refine_passes: 0,
+            refine_select: RefineSelect::default(),
         }
     }
 }
@@ -624,6 +640,18 @@ mod tests {
         let text = format!("{MINIMAL}[evaluation]\nrefine_passes = 100\n");
         let e = ExperimentConfig::from_toml(&text).unwrap_err().to_string();
         assert!(e.contains("refine_passes"), "{e}");
+    }
+
+    #[test]
+    fn refinement_selects_by_consensus_unless_told() {
+        let c = ExperimentConfig::from_toml(MINIMAL).unwrap();
+        assert_eq!(c.evaluation.refine_select, RefineSelect::Consensus);
+        let text = format!("{MINIMAL}[evaluation]\nrefine_select = \"last\"\n");
+        let c = ExperimentConfig::from_toml(&text).unwrap();
+        assert_eq!(c.evaluation.refine_select, RefineSelect::Last);
+        let text = format!("{MINIMAL}[evaluation]\nrefine_select = \"best\"\n");
+        let e = ExperimentConfig::from_toml(&text).unwrap_err();
+        assert!(e.contains("best") && e.contains("consensus"), "{e}");
     }
 
     #[test]

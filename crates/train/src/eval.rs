@@ -10,7 +10,6 @@ use std::time::Instant;
 
 use burn::prelude::*;
 use cfi2p_data::kitti::Split;
-use cfi2p_geometry::Rigid3;
 use cfi2p_geometry::frames::{Camera, Perturbed};
 use cfi2p_geometry::metrics::{
     MetricThresholds, PairRecord, PoseErrors, PoseSummary, RegistrationSummary, inlier_ratio,
@@ -18,13 +17,15 @@ use cfi2p_geometry::metrics::{
 };
 use cfi2p_geometry::pnp::RansacParams;
 use cfi2p_geometry::pnp::ransac::solve_pnp_ransac_f32;
+use cfi2p_geometry::{PinholeCamera, Rigid3};
 use cfi2p_model::Backend;
 use cfi2p_model::fine::{FineI2P, FineI2PConfig};
+use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
 use crate::baselines::{self, PerturbationSize};
 use crate::checkpoint;
-use crate::config::ExperimentConfig;
+use crate::config::{ExperimentConfig, RefineSelect};
 use crate::error::{Result, TrainError};
 use crate::report::{Series, line_plot};
 use crate::trainer::{batcher, open_split};
@@ -44,8 +45,10 @@ pub struct PairResult {
     pub errors: Option<PoseErrors>,
     /// Why PnP failed.
     pub pnp_error: Option<String>,
-    /// RANSAC inliers.
+    /// RANSAC inliers (of the first pass).
     pub pnp_inliers: usize,
+    /// The refinement pass whose pose the errors are of (0: the first; `refine_select`).
+    pub refine_pass: usize,
     /// RTE < τ_t and RRE < τ_r.
     pub success: bool,
     /// The pair's perturbation.
@@ -78,8 +81,8 @@ pub struct PairMatches {
     pub gt_pose: [[f64; 4]; 4],
     /// The pose PnP found from these matches, `None` when it failed.
     pub pose: Option<[[f64; 4]; 4]>,
-    /// The pose after `[evaluation] refine_passes` (`None` without refinement), the one the
-    /// pair's errors are of.
+    /// The pose `[evaluation] refine_passes` and `refine_select` give (`None` without
+    /// refinement), the one the pair's errors are of.
     pub refined_pose: Option<[[f64; 4]; 4]>,
     /// 3-D points in the perturbed frame.
     pub pts3d: Vec<[f32; 3]>,
@@ -196,8 +199,10 @@ const ORACLE_SALT: u64 = 0x0ac1e;
 
 /// The outcome of [`refine`].
 pub(crate) struct Refined<A> {
-    /// The pose after every pass.
+    /// The selected pose (`[evaluation] refine_select`).
     pub(crate) pose: Rigid3<A, Camera>,
+    /// Which pose that is: 0 the first, k the k-th pass's.
+    pub(crate) pass: usize,
     /// Network and PnP time of the passes, ms.
     pub(crate) network_ms: f64,
     pub(crate) pnp_ms: f64,
@@ -206,7 +211,9 @@ pub(crate) struct Refined<A> {
 /// `[evaluation] refine_passes` of test-time refinement, for `cfi2p-eval` and `cfi2p-register`:
 /// the network again on `sample`'s cloud moved by the current pose (a nearly aligned pair;
 /// whether that helps depends on the model, see the README), the new pose composed with it. A
-/// pass that finds no pose keeps the previous one. `A` is the frame of `sample`'s cloud.
+/// pass that finds no pose keeps the previous one. `A` is the frame of `sample`'s cloud;
+/// `first_pts3d`/`first_pts2d` are the matches `first` was solved from.
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn refine<A>(
     model: &FineI2P,
     config: &ExperimentConfig,
@@ -215,21 +222,73 @@ pub(crate) fn refine<A>(
     ransac: &RansacParams,
     seed: u64,
     first: Rigid3<A, Camera>,
+    (first_pts3d, first_pts2d): (&[[f32; 3]], &[[f32; 2]]),
 ) -> Result<Refined<A>> {
-    let mut refined = Refined { pose: first, network_ms: 0.0, pnp_ms: 0.0 };
-    for _ in 0..config.evaluation.refine_passes {
-        let moved: Rigid3<Perturbed, Perturbed> = refined.pose.reframe();
+    let passes = config.evaluation.refine_passes;
+    let mut refined = Refined { pose: first, pass: 0, network_ms: 0.0, pnp_ms: 0.0 };
+    if passes == 0 {
+        return Ok(refined);
+    }
+    // every pass's matches, their points mapped back into `A`: the vote of the selection
+    let mut pool: Vec<([f32; 3], [f32; 2])> =
+        first_pts3d.iter().copied().zip(first_pts2d.iter().copied()).collect();
+    let mut poses = vec![first];
+    let mut current = first;
+    for _ in 0..passes {
+        let moved: Rigid3<Perturbed, Perturbed> = current.reframe();
         let t = Instant::now();
         let batch = batcher(config)?.try_batch(vec![sample.with_cloud_moved(&moved)], device)?;
         let (_, ex) = model.correspondences(batch.input, config.evaluation.count_rule, seed);
         let t_pnp = Instant::now();
         if let Ok(sol) = solve_pnp_ransac_f32(&ex.pts3d, &ex.pts2d, &sample.intrinsics, ransac) {
-            refined.pose = Rigid3::<A, Camera>::from_isometry(sol.pose) * moved.reframe::<A, A>();
+            current = Rigid3::<A, Camera>::from_isometry(sol.pose) * moved.reframe::<A, A>();
         }
         refined.pnp_ms += t_pnp.elapsed().as_secs_f64() * 1e3;
         refined.network_ms += (t_pnp - t).as_secs_f64() * 1e3;
+        let back = moved.inverse().transform_points_f32(&ex.pts3d);
+        pool.extend(back.into_iter().zip(ex.pts2d.iter().copied()));
+        poses.push(current);
     }
+    refined.pass = match config.evaluation.refine_select {
+        RefineSelect::Last => passes,
+        RefineSelect::Consensus => {
+            let t = Instant::now();
+            let support: Vec<usize> = poses
+                .iter()
+                .map(|p| consensus(p, &pool, &sample.intrinsics, ransac.threshold_px))
+                .collect();
+            refined.pnp_ms += t.elapsed().as_secs_f64() * 1e3;
+            best_supported(&support)
+        }
+    };
+    refined.pose = poses[refined.pass];
     Ok(refined)
+}
+
+/// The index of the largest support, the earliest among equals: a later pass must explain
+/// strictly more to replace the pose before it.
+fn best_supported(support: &[usize]) -> usize {
+    (0..support.len()).fold(0, |best, k| if support[k] > support[best] { k } else { best })
+}
+
+/// How many of `pool`'s matches (a point in `A`, a pixel) `pose` projects in front of the
+/// camera and within `threshold_px` of their pixel.
+fn consensus<A>(
+    pose: &Rigid3<A, Camera>,
+    pool: &[([f32; 3], [f32; 2])],
+    camera: &PinholeCamera,
+    threshold_px: f64,
+) -> usize {
+    let thr2 = threshold_px * threshold_px;
+    pool.iter()
+        .filter(|(p, uv)| {
+            let q = pose.transform_point(&Point3::new(p[0] as f64, p[1] as f64, p[2] as f64));
+            camera.project_in_front(&q).is_some_and(|r| {
+                let (dx, dy) = (r.x - uv[0] as f64, r.y - uv[1] as f64);
+                dx * dx + dy * dy <= thr2
+            })
+        })
+        .count()
 }
 
 /// Evaluates one pair with an evaluation-mode model.
@@ -281,9 +340,12 @@ fn evaluate_pair(
         Err(e) => (None, Some(e.to_string()), Vec::new()),
     };
     let first_pose = pose;
+    let mut refine_pass = 0;
     if let Some(first) = first_pose {
-        let refined = refine(model, config, &sample, device, ransac, seed, first)?;
+        let first_matches = (&ex.pts3d[..], &ex.pts2d[..]);
+        let refined = refine(model, config, &sample, device, ransac, seed, first, first_matches)?;
         pose = Some(refined.pose);
+        refine_pass = refined.pass;
         network_ms += refined.network_ms;
         pnp_ms += refined.pnp_ms;
     }
@@ -318,6 +380,7 @@ fn evaluate_pair(
         errors,
         pnp_error,
         pnp_inliers: inliers.len(),
+        refine_pass,
         success,
         perturbation: PerturbationSize::of(&sample),
         no_motion: baselines::no_motion(&sample.gt_pose),
@@ -553,7 +616,7 @@ fn write_outputs(
     csv.push_str(
         ",rte_m,rre_deg,rre_geodesic_deg,success,pnp_inliers,data_ms,network_ms,pnp_ms,pnp_error,\
          perturbation_yaw_deg,perturbation_translation_m,no_motion_rte_m,no_motion_rre_deg,\
-         oracle_rte_m,oracle_rre_deg\n",
+         oracle_rte_m,oracle_rre_deg,refine_pass\n",
     );
     for p in pairs {
         let _ = write!(csv, "{},{},{}", p.index, p.id, p.num_correspondences);
@@ -567,7 +630,7 @@ fn write_outputs(
             |f: fn(&PoseErrors) -> f64| p.oracle.map_or(String::new(), |e| format!("{:.6}", f(&e)));
         let _ = writeln!(
             csv,
-            ",{},{},{},{},{},{:.3},{:.3},{:.3},{},{:.4},{:.4},{:.6},{:.6},{},{}",
+            ",{},{},{},{},{},{:.3},{:.3},{:.3},{},{:.4},{:.4},{:.6},{:.6},{},{},{}",
             e(|e| e.rte_m),
             e(|e| e.rre_deg),
             e(|e| e.rre_geodesic_deg),
@@ -583,6 +646,7 @@ fn write_outputs(
             p.no_motion.rre_deg,
             oracle(|e| e.rte_m),
             oracle(|e| e.rre_deg),
+            p.refine_pass,
         );
     }
     checkpoint::write_atomic(&dir.join("pairs.csv"), csv.as_bytes())?;
@@ -704,6 +768,42 @@ fn curves(dir: &Path, pairs: &[PairResult], th: &MetricThresholds) -> Result<()>
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn consensus_counts_matches_in_front_and_within_the_threshold() {
+        let camera = PinholeCamera::new(40.0, 41.0, 32.0, 8.0);
+        let pose: Rigid3<Perturbed, Camera> = Rigid3::new(
+            nalgebra::Rotation3::from_euler_angles(0.02, -0.3, 0.01),
+            nalgebra::Vector3::new(0.4, -0.2, 1.5),
+        );
+        let threshold_px = 1.5;
+        let mut pool = Vec::new();
+        // point k sits at reprojection error 0.3·k + 0.1 px: 0..=4 within 1.5 px, 5..=8 beyond
+        for k in 0..9 {
+            let p = Point3::new(k as f64 - 4.0, 0.5 * k as f64 - 1.0, 9.0 + k as f64);
+            let uv = camera.project(&pose.transform_point(&p));
+            let off = 0.3 * k as f64 + 0.1;
+            pool.push(([p.x as f32, p.y as f32, p.z as f32], [(uv.x + off) as f32, uv.y as f32]));
+        }
+        assert_eq!(consensus(&pose, &pool, &camera, threshold_px), 5);
+        // a point behind the camera whose projection lands on its pixel does not count
+        let q = pose.inverse().transform_point(&Point3::new(1.0, 2.0, -6.0));
+        let uv = camera.project(&Point3::new(1.0, 2.0, -6.0));
+        pool.push(([q.x as f32, q.y as f32, q.z as f32], [uv.x as f32, uv.y as f32]));
+        assert_eq!(consensus(&pose, &pool, &camera, threshold_px), 5);
+        // a pose shifted against the offsets (−0.5 m in x: 1–2 px further off) explains fewer
+        let moved: Rigid3<Perturbed, Camera> =
+            Rigid3::new(pose.rotation, pose.translation - nalgebra::Vector3::new(0.5, 0.0, 0.0));
+        assert!(consensus(&moved, &pool, &camera, threshold_px) < 5);
+    }
+
+    #[test]
+    fn a_later_pass_must_explain_strictly_more() {
+        assert_eq!(best_supported(&[7]), 0);
+        assert_eq!(best_supported(&[7, 7, 6]), 0);
+        assert_eq!(best_supported(&[7, 9, 9, 8]), 1);
+        assert_eq!(best_supported(&[3, 4, 5]), 2);
+    }
 
     #[test]
     fn an_unwritable_output_fails_before_the_evaluation() {

@@ -152,8 +152,17 @@ pub fn register(
     let pnp_ms = t2.elapsed().as_secs_f64() * 1e3;
     // the network's cloud is in the prior's camera frame: PnP refines that frame into the camera
     let first: Rigid3<Camera, Camera> = Rigid3::from_isometry(solved.pose);
-    let refined =
-        crate::eval::refine(model, config, &sample, &device, &ransac, config.data.seed, first)?;
+    let first_matches = (&ex.pts3d[..], &ex.pts2d[..]);
+    let refined = crate::eval::refine(
+        model,
+        config,
+        &sample,
+        &device,
+        &ransac,
+        config.data.seed,
+        first,
+        first_matches,
+    )?;
     let refinement = refined.pose;
     let (network_ms, pnp_ms) = (network_ms + refined.network_ms, pnp_ms + refined.pnp_ms);
     let pose: Rigid3<Lidar, Camera> = refinement * prior;
