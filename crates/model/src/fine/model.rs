@@ -713,6 +713,17 @@ impl FineI2P {
     ) -> (FineMatch, Option<MatchTrace>) {
         let CandidateTokens { mut pix, mut pts } = tokens;
         let (mut pix_states, mut pts_states) = (Vec::new(), Vec::new());
+        if let ([0, m, _], [_, n, _]) = (pix.dims(), pts.dims()) {
+            // no candidate passed the coarse threshold (e.g. a refinement pass on a cloud moved
+            // far off): flex's batched GEMM reads out of bounds on an empty batch, so the
+            // layers are skipped and the outputs are the empty tensors they would have been
+            let device = pix.device();
+            let fine_match = FineMatch {
+                fine_scores_masked: Tensor::zeros([0, m, n], &device),
+                fine_log_assign: Tensor::zeros([0, m + 1, n + 1], &device),
+            };
+            return (fine_match, tape.keep(|| MatchTrace { pix_states, pts_states }));
+        }
         for r in 0..self.p2i_ca_layers.len() {
             pix = self.p2i_ca_layers[r].forward_masked(
                 pix,
@@ -926,6 +937,23 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn no_candidates_give_empty_outputs() {
+        let device = Device::flex();
+        let model = FineI2PConfig::tiny().init(&device);
+        // the sizes of the demo's refinement pass that crashed (k·p² = 48 pixels, 32 points)
+        let [m, n, d] = [48, 32, 16];
+        let tokens = CandidateTokens {
+            pix: Tensor::<3>::zeros([0, m, d], &device),
+            pts: Tensor::<3>::zeros([0, n, d], &device),
+        };
+        let masks = |k: usize| Tensor::<2, Int>::zeros([0, k], &device).equal_elem(1);
+        let (matched, trace) = model.match_candidates(tokens, masks(m), masks(n), Tape::On);
+        assert_eq!(matched.fine_scores_masked.dims(), [0, m, n]);
+        assert_eq!(matched.fine_log_assign.dims(), [0, m + 1, n + 1]);
+        assert!(trace.is_some_and(|t| t.pix_states.is_empty() && t.pts_states.is_empty()));
     }
 
     #[test]
