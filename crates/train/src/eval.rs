@@ -16,11 +16,11 @@ use cfi2p_geometry::metrics::{
     is_success, pose_errors,
 };
 use cfi2p_geometry::pnp::RansacParams;
-use cfi2p_geometry::pnp::ransac::solve_pnp_ransac_f32;
+use cfi2p_geometry::pnp::ransac::{count_inliers, solve_pnp_ransac_f32};
 use cfi2p_geometry::{PinholeCamera, Rigid3};
 use cfi2p_model::Backend;
 use cfi2p_model::fine::{FineI2P, FineI2PConfig};
-use nalgebra::Point3;
+use nalgebra::{Point2, Point3};
 use serde::{Deserialize, Serialize};
 
 use crate::baselines::{self, PerturbationSize};
@@ -271,24 +271,19 @@ fn best_supported(support: &[usize]) -> usize {
     (0..support.len()).fold(0, |best, k| if support[k] > support[best] { k } else { best })
 }
 
-/// How many of `pool`'s matches (a point in `A`, a pixel) `pose` projects in front of the
-/// camera and within `threshold_px` of their pixel.
+/// How many of `pool`'s matches (a point in `A`, a pixel) `pose` explains, by PnP's own inlier
+/// rule ([`count_inliers`]).
 fn consensus<A>(
     pose: &Rigid3<A, Camera>,
     pool: &[([f32; 3], [f32; 2])],
     camera: &PinholeCamera,
     threshold_px: f64,
 ) -> usize {
-    let thr2 = threshold_px * threshold_px;
-    pool.iter()
-        .filter(|(p, uv)| {
-            let q = pose.transform_point(&Point3::new(p[0] as f64, p[1] as f64, p[2] as f64));
-            camera.project_in_front(&q).is_some_and(|r| {
-                let (dx, dy) = (r.x - uv[0] as f64, r.y - uv[1] as f64);
-                dx * dx + dy * dy <= thr2
-            })
-        })
-        .count()
+    let world: Vec<_> =
+        pool.iter().map(|(p, _)| Point3::new(p[0] as f64, p[1] as f64, p[2] as f64)).collect();
+    let pixels: Vec<_> =
+        pool.iter().map(|(_, uv)| Point2::new(uv[0] as f64, uv[1] as f64)).collect();
+    count_inliers(&world, &pixels, camera, &pose.to_isometry(), threshold_px)
 }
 
 /// Evaluates one pair with an evaluation-mode model.

@@ -203,6 +203,24 @@ pub fn solve_pnp_ransac_f32(
     solve_pnp_ransac(&world, &pixels, camera, params)
 }
 
+/// How many of `world` ↔ `pixels` `pose` explains by the solver's own inlier rule (in front of
+/// the camera, squared error ≤ `threshold_px²`): the support of a pose found elsewhere, e.g.
+/// to choose between the poses of several passes on the same matches.
+///
+/// # Panics
+/// When the slices differ in length.
+pub fn count_inliers(
+    world: &[Point3<f64>],
+    pixels: &[Point2<f64>],
+    camera: &PinholeCamera,
+    pose: &Isometry3<f64>,
+    threshold_px: f64,
+) -> usize {
+    assert_eq!(world.len(), pixels.len(), "count_inliers: world and pixels differ in length");
+    let thr2 = threshold_px * threshold_px;
+    Problem::new(world, pixels, camera).score(pose, thr2, thr2).inliers
+}
+
 /// The correspondences in the layouts the solvers want.
 struct Problem<'a> {
     world: &'a [Point3<f64>],
@@ -592,6 +610,22 @@ mod tests {
             assert!(false_inliers <= 5, "{false_inliers} outliers accepted");
             assert!(solution.rms_px < 1.0);
         }
+    }
+
+    #[test]
+    fn count_inliers_agrees_with_the_solution() {
+        let (_, world, pixels, _) = scene_with_outliers(11, 400, 0.5);
+        let params = RansacParams::default();
+        let solution = solve_pnp_ransac(&world, &pixels, &CAMERA, &params).unwrap();
+        let n = count_inliers(&world, &pixels, &CAMERA, &solution.pose, params.threshold_px);
+        assert_eq!(n, solution.inliers.len());
+        // a point behind the camera that lands on its pixel is not an inlier
+        let behind = Point3::new(0.3, -0.2, -5.0);
+        let q = solution.pose.inverse_transform_point(&behind);
+        let (mut w, mut px) = (world.clone(), pixels.clone());
+        w.push(q);
+        px.push(CAMERA.project(&behind));
+        assert_eq!(count_inliers(&w, &px, &CAMERA, &solution.pose, params.threshold_px), n);
     }
 
     #[test]
