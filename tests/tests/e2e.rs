@@ -101,6 +101,27 @@ fn coarse_training_validates_at_step_0_and_writes_the_run_files() {
 }
 
 #[test]
+fn every_train_line_counts_the_steps_device_to_host_reads() {
+    let _turn = one_at_a_time();
+    let TrainedRun { run, .. } = trained_run();
+    let lines = cfi2p_train::report::read_jsonl(&run.join("metrics.jsonl")).unwrap();
+    let reads = |stage: &str| -> Vec<Option<u64>> {
+        lines
+            .iter()
+            .filter(|l| l.kind == "train" && l.stage == stage)
+            .map(|l| l.host_reads)
+            .collect()
+    };
+    let (coarse, fine) = (reads("coarse"), reads("fine"));
+    assert!(!coarse.is_empty() && !fine.is_empty());
+    // a coarse step reads its loss and the stacked gradient sums, nothing else
+    assert!(coarse.iter().all(|r| *r == Some(2)), "{coarse:?}");
+    // a fine step also reads what its host-side sampling and targets need: the same every step
+    assert!(fine.iter().all(|r| *r == fine[0] && r.is_some_and(|r| r > 2)), "{fine:?}");
+    assert!(lines.iter().filter(|l| l.kind != "train").all(|l| l.host_reads.is_none()));
+}
+
+#[test]
 fn a_resumed_run_gives_the_uninterrupted_losses() {
     let _turn = one_at_a_time();
     let TrainedRun { config, file, coarse: a, .. } = trained_run();

@@ -22,6 +22,9 @@
 //! implies `host`), `ndarray` lets `host` recognise ndarray devices. The binaries' crate
 //! enables them.
 //!
+//! [`readback`] counts the device → host reads of the model and training path (the host
+//! kernels' own reads aside), so the GPU paths' transfers per step are measured, not assumed.
+//!
 //! Adding a speed path: a folder `src/<op>/` with `mod.rs` (the public function and its
 //! dispatch on [`target::Target`]), `reference.rs` (the composition), the kernel (`host.rs`)
 //! and, for training, its autodiff op (`backward.rs`), and a test in `mod.rs` that the kernel
@@ -41,6 +44,7 @@ pub mod mlp;
 pub mod neighbour_softmax_sum;
 pub mod optimal_transport;
 mod pointwise_conv1d;
+pub mod readback;
 pub mod target;
 #[cfg(test)]
 mod testing;

@@ -1,38 +1,57 @@
-//! The same forward on wgpu agrees with flex: one code path, the device chosen at run time.
-//! On wgpu the CPU-only fast paths (fused host MLP) are off, so this also checks them against
-//! Burn's tensor ops. Behind the `wgpu` cargo feature; on a machine without a GPU it runs on
-//! Mesa's software Vulkan driver (lavapipe), and skips with one line when no adapter exists:
+//! The same forward on a GPU backend agrees with flex: one code path, the device chosen at run
+//! time. On the GPU the CPU-only fast paths (fused host MLP, host attention) are off, so this
+//! also checks them against Burn's tensor ops. Behind the `wgpu` or `cuda` cargo feature; the
+//! backend is `CFI2P_GPU_BACKEND` (`wgpu` or `cuda`; default: the one compiled in, wgpu first).
+//! Without a GPU, wgpu runs on Mesa's software Vulkan driver (lavapipe); with no device at all
+//! the tests skip with one line:
 //!
 //! ```sh
 //! apt-get install -y --no-install-recommends mesa-vulkan-drivers libvulkan1
-//! cargo test --release -p cfi2p-model --features wgpu --test wgpu_consistency
+//! cargo test --release -p cfi2p-model --features wgpu --test gpu_consistency
 //! ```
-#![cfg(feature = "wgpu")]
+//!
+//! The same check at the official sizes (the parity fixtures' weights and KITTI sample, 40960
+//! points) is ignored by default, since it takes minutes on lavapipe; `scripts/device-check.sh`
+//! runs it on GPUs (`-- --include-ignored`).
+#![cfg(any(feature = "wgpu", feature = "cuda"))]
 
 use std::panic::{AssertUnwindSafe, catch_unwind};
 
 use burn::prelude::*;
 use cfi2p_model::coarse::CoarseInput;
-use cfi2p_model::fine::{Candidates, FineInput, FineRequest, SamplingReplay};
+use cfi2p_model::fine::{
+    Candidates, FineI2P, FineI2PConfig, FineInput, FineRequest, SamplingReplay,
+};
+use cfi2p_model::weights::load_state_dict;
 use cfi2p_model::{Backend, Traced};
-use cfi2p_testkit::model::{random_fine_input, tiny_fine_config};
+use cfi2p_testkit::model::{node2proxy, parity_file, random_fine_input, tiny_fine_config};
 
 /// f32 on two backends with different reduction orders, through 2 attention blocks, the
 /// point hierarchy and 10 Sinkhorn iterations: relative to each tensor's largest value.
 const BACKEND_REL_TOLERANCE: f32 = 1e-4;
 
-fn wgpu_device() -> Option<Device> {
+/// The GPU backend under test: `CFI2P_GPU_BACKEND`, else the one compiled in.
+fn gpu_backend() -> Backend {
+    match std::env::var("CFI2P_GPU_BACKEND") {
+        Ok(name) => name.parse().expect("CFI2P_GPU_BACKEND: wgpu or cuda"),
+        Err(_) if Backend::Wgpu.is_compiled() => Backend::Wgpu,
+        Err(_) => Backend::Cuda,
+    }
+}
+
+fn gpu_device() -> Option<Device> {
+    let backend = gpu_backend();
     let probe = catch_unwind(AssertUnwindSafe(|| {
-        let device = Backend::Wgpu.device().ok()?;
-        // adapter discovery happens on the first operation and panics when there is none
+        let device = backend.device().ok()?;
         let v = Tensor::<1>::from_floats([1.0, 2.0], &device).sum().into_scalar::<f32>();
         (v == 3.0).then_some(device)
     }));
     let device = probe.ok().flatten();
-    if device.is_none() {
-        eprintln!(
-            "skipping: no wgpu adapter (for lavapipe: apt-get install mesa-vulkan-drivers libvulkan1)"
-        );
+    match &device {
+        Some(d) => eprintln!("{backend} device: {d:?}"),
+        None => eprintln!(
+            "skipping: no {backend} device (for wgpu on lavapipe: apt-get install mesa-vulkan-drivers libvulkan1)"
+        ),
     }
     device
 }
@@ -49,16 +68,47 @@ fn max_rel(name: &str, cpu: Tensor<3>, gpu: Tensor<3>) {
         .filter(|(x, _)| x.abs() < 1e5)
         .map(|(x, y)| (x - y).abs())
         .fold(0f32, f32::max);
-    eprintln!("{name}: max |flex − wgpu| = {worst:.3e} (largest |value| {scale:.3e})");
+    eprintln!("{name}: max |flex − gpu| = {worst:.3e} (largest |value| {scale:.3e})");
     assert!(
         worst <= BACKEND_REL_TOLERANCE * scale,
         "{name}: {worst} > {BACKEND_REL_TOLERANCE} × {scale}"
     );
 }
 
+/// The fine forward on both backends from the same candidates, flex's point sampling and patch
+/// choice replayed on the GPU, every stage's output compared; returns the candidate count.
+fn compare_fine(
+    (model_cpu, input_cpu, cpu): (&FineI2P, FineInput, &Device),
+    (model_gpu, input_gpu, gpu): (&FineI2P, FineInput, &Device),
+    candidates: impl Fn(&Device) -> Candidates,
+) -> usize {
+    let (out_cpu, trace_cpu) = model_cpu.forward_traced(FineRequest {
+        input: input_cpu,
+        candidates: candidates(cpu),
+        replay: SamplingReplay::default(),
+    });
+    assert!(!out_cpu.sampling.b_idx.is_empty(), "no candidates to compare");
+    let replay = SamplingReplay {
+        pt_idx: Some(out_cpu.sampling.pt_idx.clone()),
+        top_patches: Some(out_cpu.sampling.top_patches.clone()),
+        seed: 0,
+    };
+    let (out_gpu, trace_gpu) = model_gpu.forward_traced(FineRequest {
+        input: input_gpu,
+        candidates: candidates(gpu),
+        replay,
+    });
+    assert_eq!(out_cpu.sampling.b_idx, out_gpu.sampling.b_idx);
+    max_rel("fine pt_feat_fine", out_cpu.features.pt_feat_fine, out_gpu.features.pt_feat_fine);
+    max_rel("fine pixel tokens", trace_cpu.tokens.pix, trace_gpu.tokens.pix);
+    max_rel("fine point tokens", trace_cpu.tokens.pts, trace_gpu.tokens.pts);
+    max_rel("fine log-OT", out_cpu.fine_log_assign, out_gpu.fine_log_assign);
+    out_cpu.sampling.b_idx.len()
+}
+
 #[test]
 fn tiny_coarse_and_fine_forward_match_flex() {
-    let Some(gpu) = wgpu_device() else { return };
+    let Some(gpu) = gpu_device() else { return };
     let cpu = Backend::Flex.device().unwrap();
     let config = tiny_fine_config();
     cpu.seed(7);
@@ -96,24 +146,53 @@ fn tiny_coarse_and_fine_forward_match_flex() {
         let t = Tensor::<3>::from_data(TensorData::new(gt.clone(), [b, ni, np]), device);
         Candidates::GroundTruth { scores_gt: t.clone(), num_map: t }
     };
-    let (out_cpu, trace_cpu) = model_cpu.forward_traced(FineRequest {
-        input: input_cpu,
-        candidates: candidates(&cpu),
-        replay: SamplingReplay::default(),
-    });
-    let replay = SamplingReplay {
-        pt_idx: Some(out_cpu.sampling.pt_idx.clone()),
-        top_patches: Some(out_cpu.sampling.top_patches.clone()),
-        seed: 0,
+    compare_fine((&model_cpu, input_cpu, &cpu), (&model_gpu, input_gpu, &gpu), candidates);
+}
+
+/// The official network with the fixtures' weights, and the fixtures' KITTI sample.
+fn official_model_and_input(device: &Device) -> Option<(FineI2P, FineInput)> {
+    let (weights, sample) =
+        (parity_file("weights.safetensors")?, parity_file("sample.safetensors")?);
+    let config = FineI2PConfig::new();
+    let mut model = config.init(device);
+    load_state_dict(&mut model, &weights, true).expect("official weights");
+    let node = sample.float::<2>("node", device).unwrap().unsqueeze_dim(0);
+    let input = FineInput {
+        coarse: CoarseInput {
+            img: sample.float::<3>("img", device).unwrap().unsqueeze_dim(0),
+            pc: sample.float::<2>("pc", device).unwrap().unsqueeze_dim(0),
+            node2proxy: node2proxy(&node, config.coarse.point.num_proxy),
+            node,
+            pt2node: sample.int::<1>("pt2node", device).unwrap().unsqueeze_dim(0),
+        },
+        point_xy_float: sample.float::<2>("point_xy_float", device).unwrap().unsqueeze_dim(0),
     };
-    let (out_gpu, trace_gpu) = model_gpu.forward_traced(FineRequest {
-        input: input_gpu,
-        candidates: candidates(&gpu),
-        replay,
-    });
-    assert_eq!(out_cpu.sampling.b_idx, out_gpu.sampling.b_idx);
-    max_rel("fine pt_feat_fine", out_cpu.features.pt_feat_fine, out_gpu.features.pt_feat_fine);
-    max_rel("fine pixel tokens", trace_cpu.tokens.pix, trace_gpu.tokens.pix);
-    max_rel("fine point tokens", trace_cpu.tokens.pts, trace_gpu.tokens.pts);
-    max_rel("fine log-OT", out_cpu.fine_log_assign, out_gpu.fine_log_assign);
+    Some((model, input))
+}
+
+#[test]
+#[ignore = "official sizes: minutes on lavapipe; scripts/device-check.sh runs it on GPUs"]
+fn official_coarse_and_fine_forward_match_flex() {
+    let Some(gpu) = gpu_device() else { return };
+    let cpu = Backend::Flex.device().unwrap();
+    let Some((model_cpu, input_cpu)) = official_model_and_input(&cpu) else { return };
+    let Some((model_gpu, input_gpu)) = official_model_and_input(&gpu) else { return };
+
+    let coarse_cpu = model_cpu.coarse_model.forward(input_cpu.coarse.clone());
+    let coarse_gpu = model_gpu.coarse_model.forward(input_gpu.coarse.clone());
+    max_rel("coarse img_proxy", coarse_cpu.img_proxy, coarse_gpu.img_proxy);
+    max_rel("coarse pt_proxy", coarse_cpu.pt_proxy, coarse_gpu.pt_proxy);
+    let [b, ni1, np1] = coarse_cpu.log_assign.dims();
+    max_rel("coarse log-OT", coarse_cpu.log_assign.clone(), coarse_gpu.log_assign);
+
+    // flex's coarse scores as the candidates of both, so both match the same sets
+    let scores = coarse_cpu.log_assign.exp().narrow(1, 0, ni1 - 1).narrow(2, 0, np1 - 1);
+    let scores = scores.into_data();
+    let candidates = |device: &Device| {
+        let t = Tensor::<3>::from_data(scores.clone(), device);
+        assert_eq!(t.dims(), [b, ni1 - 1, np1 - 1]);
+        Candidates::GroundTruth { scores_gt: t.clone(), num_map: t }
+    };
+    let l = compare_fine((&model_cpu, input_cpu, &cpu), (&model_gpu, input_gpu, &gpu), candidates);
+    eprintln!("official sizes: {l} candidates");
 }

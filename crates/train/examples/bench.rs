@@ -1,9 +1,11 @@
 //! Benchmark at the official sizes, B = 1 on the CPU (issue 5's table):
 //! coarse forward, fine forward, test-time extraction, total, peak memory, parameter count,
-//! and a coarse training step (forward + backward) at the batch sizes given.
+//! a coarse training step (forward + backward + Adam) at the batch sizes given and a fine
+//! training step at batch 3 (`--fine-batch`, 0 to skip), each with the
+//! device → host reads it made (`cfi2p_kernels::readback`: on a GPU, transfers).
 //!
 //! ```sh
-//! RAYON_NUM_THREADS=2 cargo run --release -p cfi2p-train --example bench -- [--backend flex] [--train-batches 1,8] [--runs 3]
+//! RAYON_NUM_THREADS=2 cargo run --release -p cfi2p-train --example bench -- [--backend flex] [--train-batches 1,8] [--fine-batch 3] [--runs 3] [--only eval|train]
 //! ```
 //!
 //! Uses the parity fixtures (official random weights and the KITTI sample, ~100 candidates)
@@ -17,6 +19,7 @@ use burn::optim::decay::WeightDecayConfig;
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::prelude::*;
 use burn::tensor::Distribution;
+use cfi2p_kernels::readback::{self, Readbacks};
 use cfi2p_model::coarse::CoarseInput;
 use cfi2p_model::fine::{
     Candidates, CountRule, ExtractionInput, FineI2PConfig, FineInput, SamplingReplay,
@@ -40,6 +43,10 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+fn describe(r: Readbacks) -> String {
+    format!("{} ({:.1} KiB)", r.reads, r.bytes as f64 / 1024.0)
+}
+
 fn arg(name: &str) -> Option<String> {
     let args: Vec<String> = std::env::args().collect();
     args.iter().position(|a| a == name).and_then(|i| args.get(i + 1).cloned())
@@ -58,11 +65,12 @@ fn main() {
 
     let config = FineI2PConfig::new();
     let mut model = config.init(&device);
+    let weights = fixtures
+        .as_ref()
+        .map(|dir| StateDict::from_safetensors(dir.join("weights.safetensors")).expect("weights"));
     let (input, source) = match &fixtures {
         Some(dir) => {
-            let weights =
-                StateDict::from_safetensors(dir.join("weights.safetensors")).expect("weights");
-            load_state_dict(&mut model, &weights, true).expect("load");
+            load_state_dict(&mut model, weights.as_ref().unwrap(), true).expect("load");
             let s = StateDict::from_safetensors(dir.join("sample.safetensors")).expect("sample");
             let node = s.float::<2>("node", &device).unwrap().unsqueeze_dim(0);
             let input = FineInput {
@@ -111,7 +119,84 @@ fn main() {
     }
     if only.as_deref() != Some("eval") {
         bench_train(&config, &input, &device, &train_batches);
+        let fine_batch: usize = arg("--fine-batch").map_or(3, |b| b.parse().expect("fine batch"));
+        if fine_batch > 0 {
+            bench_fine_train(&config, &input, weights.as_ref(), &device, fine_batch);
+        }
     }
+}
+
+fn adam() -> burn::optim::ModuleOptimizer {
+    AdamConfig::new()
+        .with_beta_1(0.9)
+        .with_beta_2(0.99)
+        .with_weight_decay(Some(WeightDecayConfig::new(1e-6)))
+        .with_grad_clipping(Some(GradientClippingConfig::Value(1.0)))
+        .init()
+}
+
+/// `b` copies of a one-sample input, on `device`.
+fn replicate(input: &FineInput, b: usize, device: &Device) -> FineInput {
+    let rep3 = |t: &Tensor<3>| Tensor::cat(vec![t.clone(); b], 0).to_device(device);
+    let rep2 = |t: &Tensor<2, Int>| Tensor::cat(vec![t.clone(); b], 0).to_device(device);
+    let x = &input.coarse;
+    FineInput {
+        coarse: CoarseInput {
+            img: Tensor::cat(vec![x.img.clone(); b], 0).to_device(device),
+            pc: rep3(&x.pc),
+            node: rep3(&x.node),
+            pt2node: rep2(&x.pt2node),
+            node2proxy: rep2(&x.node2proxy),
+        },
+        point_xy_float: rep3(&input.point_xy_float),
+    }
+}
+
+/// A fine training step as the official KITTI schedule runs it (batch 3, the coarse network
+/// frozen): the fine forward with its coarse pass, backward, Adam. The candidates are the
+/// predicted ones (the fixture's weights give ~100 a sample), where training takes those of
+/// W^c; the loss is the mean of the fine log-assignment, whose backward costs what the NLL's
+/// does (both reach every entry).
+fn bench_fine_train(
+    config: &FineI2PConfig,
+    input: &FineInput,
+    weights: Option<&StateDict>,
+    device: &Device,
+    b: usize,
+) {
+    let ad = device.clone().autodiff();
+    let mut model = config.init(&ad);
+    if let Some(w) = weights {
+        load_state_dict(&mut model, w, true).expect("load");
+    }
+    let mut optim = adam();
+    let batch = replicate(input, b, &ad);
+    for step in 0..2 {
+        let t = Instant::now();
+        let before = readback::on_this_thread();
+        let replay = SamplingReplay { seed: step, ..Default::default() };
+        let out = model.forward(batch.clone(), &Candidates::Predicted, &replay);
+        let candidates = out.sampling.b_idx.len();
+        let loss = out.fine_log_assign.mean();
+        let _ = readback::scalar(loss.clone());
+        let t_fwd = t.elapsed().as_secs_f64();
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        let t_bwd = t.elapsed().as_secs_f64() - t_fwd;
+        model = optim.step(5e-4, model, grads);
+        let total = t.elapsed().as_secs_f64();
+        let reads = readback::on_this_thread() - before;
+        let what = if step == 0 { "warm-up" } else { "timed" };
+        println!(
+            "{what} fine step B = {b} (L = {candidates}): forward {t_fwd:.3} s, backward {t_bwd:.3} s, Adam {:.3} s",
+            total - t_fwd - t_bwd
+        );
+        if step == 1 {
+            println!("| fine training step fwd+bwd+Adam, B = {b} | {total:.3} s |");
+            println!("| fine training step per sample, B = {b} | {:.3} s |", total / b as f64);
+            println!("device → host reads of the step: {}", describe(reads));
+        }
+    }
+    println!("peak RSS after the fine step: {:.0} MiB", peak_rss_mib());
 }
 
 fn bench_eval(
@@ -123,6 +208,7 @@ fn bench_eval(
     let (mut t_coarse, mut t_fine, mut t_extract) = (Vec::new(), Vec::new(), Vec::new());
     let mut candidates = 0;
     let mut kept = 0;
+    let (mut reads_fine, mut reads_extract) = (Readbacks::default(), Readbacks::default());
     for _ in 0..runs {
         let t = Instant::now();
         let out = model.coarse_model.forward(input.coarse.clone());
@@ -130,12 +216,16 @@ fn bench_eval(
         t_coarse.push(t.elapsed().as_secs_f64());
 
         let t = Instant::now();
+        let before = readback::on_this_thread();
         let out = model.forward(input.clone(), &Candidates::Predicted, &SamplingReplay::default());
+        reads_fine = readback::on_this_thread() - before;
+        // the timing's own synchronisation, not the model's
         let _ = out.fine_log_assign.clone().into_data();
         t_fine.push(t.elapsed().as_secs_f64());
         candidates = out.sampling.b_idx.len();
 
         let t = Instant::now();
+        let before = readback::on_this_thread();
         let set_sizes = out.sampling.n_idx.iter().map(|&j| out.sampling.set_sizes[0][j]).collect();
         let ex = extract_correspondences(
             ExtractionInput {
@@ -151,6 +241,7 @@ fn bench_eval(
             CountRule::Code,
         );
         t_extract.push(t.elapsed().as_secs_f64());
+        reads_extract = readback::on_this_thread() - before;
         kept = ex.corr_cand.len();
     }
     let (c, f, e) = (median(t_coarse), median(t_fine), median(t_extract));
@@ -162,6 +253,11 @@ fn bench_eval(
     println!("| test-time extraction | {e:.4} |");
     println!("| total eval (fine forward + extraction) | {:.3} |", f + e);
     println!("peak RSS after eval: {:.0} MiB", peak_rss_mib());
+    println!(
+        "device → host reads: fine forward {}, extraction {}",
+        describe(reads_fine),
+        describe(reads_extract)
+    );
 
     // breakdown of the fine stage (one run)
     let coarse_out = model.coarse_model.forward(input.coarse.clone());
@@ -286,12 +382,7 @@ fn bench_train(
     let ad = device.clone().autodiff();
     for &b in train_batches {
         let mut coarse = config.coarse.clone().init(&ad);
-        let mut optim = AdamConfig::new()
-            .with_beta_1(0.9)
-            .with_beta_2(0.99)
-            .with_weight_decay(Some(WeightDecayConfig::new(1e-6)))
-            .with_grad_clipping(Some(GradientClippingConfig::Value(1.0)))
-            .init();
+        let mut optim = adam();
         let rep = |t: Tensor<3>| Tensor::cat(vec![t; b], 0);
         let x = &input.coarse;
         let batch = CoarseInput {
@@ -303,14 +394,17 @@ fn bench_train(
         };
         for step in 0..2 {
             let t = Instant::now();
+            let before = readback::on_this_thread();
             let out = coarse.forward(batch.clone());
             let loss = out.log_assign.mean();
-            let _ = loss.clone().into_data();
+            // the trainer reads every step's loss (logging, the non-finite check)
+            let _ = readback::scalar(loss.clone());
             let t_fwd = t.elapsed().as_secs_f64();
             let grads = GradientsParams::from_grads(loss.backward(), &coarse);
             let t_bwd = t.elapsed().as_secs_f64() - t_fwd;
             coarse = optim.step(1e-3, coarse, grads);
             let total = t.elapsed().as_secs_f64();
+            let reads = readback::on_this_thread() - before;
             let what = if step == 0 { "warm-up" } else { "timed" };
             println!(
                 "{what} step B = {b}: forward {t_fwd:.3} s, backward {t_bwd:.3} s, Adam {:.3} s",
@@ -318,6 +412,11 @@ fn bench_train(
             );
             if step == 1 {
                 println!("| coarse training step fwd+bwd+Adam, B = {b} | {total:.3} s |");
+                println!(
+                    "| coarse training step per sample, B = {b} | {:.3} s |",
+                    total / b as f64
+                );
+                println!("device → host reads of the step: {}", describe(reads));
             }
         }
         println!("peak RSS after B = {b}: {:.0} MiB", peak_rss_mib());

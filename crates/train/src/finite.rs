@@ -9,6 +9,7 @@ use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
 use burn::prelude::*;
 use cfi2p_data::Sample;
+use cfi2p_kernels::readback;
 
 /// The dotted module path of every float parameter and the `Σ|grad|` of those that have one.
 struct GradientSums<'a> {
@@ -43,11 +44,7 @@ pub fn non_finite_gradients<M: Module>(model: &M, grads: &GradientsParams) -> Ve
     if visitor.sums.is_empty() {
         return Vec::new();
     }
-    let sums = Tensor::cat(visitor.sums, 0)
-        .into_data()
-        .convert::<f32>()
-        .try_to_vec::<f32>()
-        .expect("float sums");
+    let sums = readback::floats(Tensor::cat(visitor.sums, 0));
     visitor.names.into_iter().zip(sums).filter(|(_, s)| !s.is_finite()).map(|(n, _)| n).collect()
 }
 

@@ -41,6 +41,10 @@ pub struct MetricRecord {
     /// What went non-finite, and in which samples (`nonfinite` lines).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub note: Option<String>,
+    /// Device → host reads of the step (train lines; `cfi2p_kernels::readback`): on a GPU each
+    /// is a transfer and a synchronisation, so a backend that reads more than flex shows here.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub host_reads: Option<u64>,
 }
 
 /// One line of `registration.jsonl`: the test protocol run during training.
@@ -437,6 +441,7 @@ mod tests {
             samples_per_s: None,
             candidates: None,
             note: None,
+            host_reads: None,
         };
         let line = |step| serde_json::to_string(&rec(step)).unwrap();
         // killed between a whole record and its newline: the record stays
@@ -475,6 +480,7 @@ mod tests {
             samples_per_s: None,
             candidates: None,
             note: None,
+            host_reads: None,
         };
         for (s, l) in [(1, 3.0), (2, 2.0), (2, 2.5), (3, 1.0)] {
             append_jsonl(&path, &rec(s, l)).unwrap();

@@ -2,6 +2,7 @@
 //! batcher → model → fine targets from the model's samples → losses).
 
 use burn::prelude::*;
+use cfi2p_kernels::readback;
 use cfi2p_model::CoarseI2P;
 use cfi2p_model::fine::{Candidates, FineI2P, FineOutput, SamplingReplay};
 use cfi2p_supervision::{
@@ -73,18 +74,6 @@ pub fn fine_loss(
     Ok((value, l))
 }
 
-fn host_f32<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_to_vec::<f32>().expect("float tensor")
-}
-
-fn host_i64<const D: usize>(t: Tensor<D, Int>) -> Vec<i64> {
-    t.into_data().convert::<i64>().try_to_vec::<i64>().expect("int tensor")
-}
-
-fn host_bool<const D: usize>(t: Tensor<D, Bool>) -> Vec<bool> {
-    host_i64(t.int()).into_iter().map(|v| v != 0).collect()
-}
-
 /// W^ℓ of every candidate of a fine forward (spec §3.3), from its sampled pixels and points.
 pub fn fine_targets(
     out: &FineOutput,
@@ -95,10 +84,10 @@ pub fn fine_targets(
     let l = s.b_idx.len();
     let [_, _, m] = s.pixel_xy.dims();
     let [_, _, n] = s.point_xy.dims();
-    let xy = host_i64(s.pixel_xy.clone()); // [L, 2, m]
-    let pix_mask = host_bool(s.pixel_mask.clone()); // [L, m]
-    let pts = host_f32(s.point_xy.clone()); // [L, 2, n]
-    let pt_mask = host_bool(s.pt_mask.clone()); // [L, n]
+    let xy = readback::ints(s.pixel_xy.clone()); // [L, 2, m]
+    let pix_mask = readback::bools(s.pixel_mask.clone()); // [L, m]
+    let pts = readback::floats(s.point_xy.clone()); // [L, 2, n]
+    let pt_mask = readback::bools(s.pt_mask.clone()); // [L, n]
     // per candidate: pixel centres, point projections, point depths
     type Candidate = (Vec<[i64; 2]>, Vec<[f32; 2]>, Vec<f32>);
     let mut per: Vec<Candidate> = Vec::with_capacity(l);

@@ -26,6 +26,7 @@ use cfi2p_data::Sample;
 use cfi2p_data::batch::epoch_order;
 use cfi2p_data::dataset::Dataset;
 use cfi2p_data::kitti::Split;
+use cfi2p_kernels::readback;
 use cfi2p_model::fine::{FineI2P, FineI2PConfig};
 use cfi2p_model::{Backend, CoarseI2P, CoarseI2PConfig};
 use serde::{Deserialize, Serialize};
@@ -271,10 +272,8 @@ pub fn train_coarse(
     let config = open_run(run_dir)?;
     let model_cfg = config.model_config().map_err(TrainError::Other)?.coarse;
     let device = backend.device()?.autodiff();
-    let init = |c: &CoarseI2PConfig| {
-        device.seed(config.train.seed);
-        c.init(&device)
-    };
+    let host = host_device()?;
+    let init = |c: &CoarseI2PConfig| init_on_host(&host, &device, config.train.seed, |d| c.init(d));
     run_stage::<CoarseI2P>(run_dir, &config, &model_cfg, (&device, backend), init, 0.0, options)
 }
 
@@ -288,11 +287,9 @@ pub fn train_fine(
     let config = open_run(run_dir)?;
     let model_cfg = config.model_config().map_err(TrainError::Other)?;
     let device = backend.device()?.autodiff();
+    let host = host_device()?;
     let coarse_dir = run_dir.join(StageKind::Coarse.name());
-    let init = |c: &FineI2PConfig| {
-        device.seed(config.train.seed);
-        c.init(&device)
-    };
+    let init = |c: &FineI2PConfig| init_on_host(&host, &device, config.train.seed, |d| c.init(d));
     let ckpt = checkpoint::resolve(&coarse_dir).map_err(|_| {
         TrainError::checkpoint(&coarse_dir, "no coarse checkpoint: train the coarse stage first")
     })?;
@@ -318,6 +315,26 @@ pub fn train_fine(
         coarse_elapsed_s,
         options,
     )
+}
+
+/// The device fresh weights are drawn on: flex with autodiff, whatever the run's backend.
+fn host_device() -> Result<Device> {
+    Ok(Backend::Flex.device()?.autodiff())
+}
+
+/// A fresh model drawn on `host` from `seed`, then moved to `device`. Each backend has its own
+/// random generator, so drawing on the run's device would start wgpu and flex from different
+/// weights; drawn on the host, every backend trains the same network (and flex, where `host`
+/// is the run's device, draws exactly what it drew on its own).
+fn init_on_host<M: Module>(
+    host: &Device,
+    device: &Device,
+    seed: u64,
+    init: impl FnOnce(&Device) -> M,
+) -> M {
+    host.seed(seed);
+    let model = init(host);
+    if host == device { model } else { model.to_device(device) }
 }
 
 fn stage_config(config: &ExperimentConfig, kind: StageKind) -> (&StageConfig, &StepLrConfig) {
@@ -506,7 +523,7 @@ impl<'a> StageRun<'a> {
         // `valid()` copies them, and is otherwise only new handles on the same tensors
         let before = model.valid();
         let (loss, l) = model.loss(&batch, self.config, true, seed)?;
-        let value: f32 = loss.clone().into_scalar();
+        let value = readback::scalar(loss.clone());
         let skipped = |what: String| {
             let inputs = inputs.map(|i| format!("; non-finite input: {i}")).unwrap_or_default();
             Step::Skipped { what: format!("{what} in samples {}{inputs}", names.join(", ")) }
@@ -548,7 +565,7 @@ impl<'a> StageRun<'a> {
                 empty += 1;
                 continue;
             }
-            sum += loss.into_scalar::<f32>() as f64;
+            sum += readback::scalar(loss) as f64;
             used += 1;
         }
         Ok(((used > 0).then(|| (sum / used as f64) as f32), empty))
@@ -556,14 +573,16 @@ impl<'a> StageRun<'a> {
 
     /// Appends one line to `metrics.jsonl`.
     fn record(&self, state: &LoopState, epoch: usize, line: Line) -> Result<()> {
-        let (kind, loss, lr, samples_per_s, candidates, note) = match line {
-            Line::Train { loss, lr, samples_per_s, candidates } => {
-                ("train", Some(loss), Some(lr), Some(samples_per_s), candidates, None)
+        let (kind, loss, lr, samples_per_s, candidates, note, host_reads) = match line {
+            Line::Train { loss, lr, samples_per_s, candidates, host_reads } => {
+                let speed = Some(samples_per_s);
+                ("train", Some(loss), Some(lr), speed, candidates, None, Some(host_reads))
             }
             Line::Val { loss, empty } => {
-                ("val", loss, None, None, (self.kind == StageKind::Fine).then_some(empty), None)
+                let empty = (self.kind == StageKind::Fine).then_some(empty);
+                ("val", loss, None, None, empty, None, None)
             }
-            Line::NonFinite { what } => ("nonfinite", None, None, None, None, Some(what)),
+            Line::NonFinite { what } => ("nonfinite", None, None, None, None, Some(what), None),
         };
         append_jsonl(
             &self.metrics,
@@ -577,6 +596,7 @@ impl<'a> StageRun<'a> {
                 samples_per_s,
                 candidates,
                 note,
+                host_reads,
             },
         )
     }
@@ -643,7 +663,7 @@ enum Step {
 
 /// A line of `metrics.jsonl`.
 enum Line {
-    Train { loss: f32, lr: f64, samples_per_s: f64, candidates: Option<usize> },
+    Train { loss: f32, lr: f64, samples_per_s: f64, candidates: Option<usize>, host_reads: u64 },
     Val { loss: Option<f32>, empty: usize },
     NonFinite { what: String },
 }
@@ -719,7 +739,9 @@ fn run_stage<M: Trainable>(
             if options.nan_at_steps.contains(&state.step) {
                 samples[0].img[0] = f32::NAN;
             }
-            let (next, step) = run.train_step(model, &mut optim, &state, samples)?;
+            let (result, reads) =
+                readback::counted(|| run.train_step(model, &mut optim, &state, samples));
+            let (next, step) = result?;
             model = next;
             let step_index = state.step;
             let epoch = advance(&mut state, run.steps_per_epoch);
@@ -730,7 +752,9 @@ fn run_stage<M: Trainable>(
                     let samples_per_s = stage.batch_size as f64 / elapsed;
                     outcome.train_losses.push((state.step, loss));
                     progress.step(state.step, epoch, loss, lr, samples_per_s);
-                    run.record(&state, epoch, Line::Train { loss, lr, samples_per_s, candidates })?;
+                    let host_reads = reads.reads;
+                    let line = Line::Train { loss, lr, samples_per_s, candidates, host_reads };
+                    run.record(&state, epoch, line)?;
                 }
                 Step::Skipped { what } => {
                     state.nonfinite_in_a_row += 1;

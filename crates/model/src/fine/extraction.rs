@@ -2,6 +2,7 @@
 //! confidence sorting (Eq. 13) and expected point count (Eq. 14), with the code's variants.
 
 use burn::prelude::*;
+use cfi2p_kernels::readback;
 use serde::{Deserialize, Serialize};
 
 /// How many points a candidate keeps (spec §5 step 2 and quirk 10).
@@ -67,34 +68,18 @@ pub struct Extraction {
     pub scores: Vec<f32>,
 }
 
-fn host<T: burn::tensor::Element, const D: usize>(t: Tensor<D>) -> Vec<T> {
-    t.into_data().convert::<T>().try_to_vec::<T>().expect("float tensor")
-}
-
-fn host_bool<const D: usize>(t: Tensor<D, Bool>) -> Vec<bool> {
-    t.int()
-        .into_data()
-        .convert::<i32>()
-        .try_to_vec::<i32>()
-        .expect("bool tensor")
-        .into_iter()
-        .map(|v| v != 0)
-        .collect()
-}
-
 /// Spec §5 steps 1–6 on L candidates.
 pub fn extract_correspondences(input: ExtractionInput, rule: CountRule) -> Extraction {
     let [l, m1, n1] = input.fine_log_assign.dims();
     let (m, n) = (m1 - 1, n1 - 1);
     let [_, ni] = input.coarse_scores.dims();
     let k = input.topk.min(ni);
-    let p = host::<f32, 3>(input.fine_log_assign.exp());
-    let cs = host::<f32, 2>(input.coarse_scores);
-    let pt_mask = host_bool(input.pt_mask);
-    let pix_mask = host_bool(input.pixel_mask);
-    let xy: Vec<i64> =
-        input.pixel_xy.into_data().convert::<i64>().try_to_vec::<i64>().expect("pixel xy");
-    let p3 = host::<f32, 3>(input.point_3d);
+    let p = readback::floats(input.fine_log_assign.exp());
+    let cs = readback::floats(input.coarse_scores);
+    let pt_mask = readback::bools(input.pt_mask);
+    let pix_mask = readback::bools(input.pixel_mask);
+    let xy = readback::ints(input.pixel_xy);
+    let p3 = readback::floats(input.point_3d);
     let at = |c: usize, i: usize, j: usize| p[(c * m1 + i) * n1 + j];
 
     let mut out = Extraction {

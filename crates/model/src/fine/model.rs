@@ -2,6 +2,7 @@ use burn::module::Param;
 use burn::prelude::*;
 use cfi2p_kernels::index::gather_columns;
 use cfi2p_kernels::log_optimal_transport;
+use cfi2p_kernels::readback;
 use serde::{Deserialize, Serialize};
 
 use super::extraction::{CountRule, Extraction, ExtractionInput, extract_correspondences};
@@ -376,14 +377,6 @@ impl FineI2PConfig {
     }
 }
 
-fn host_ints(t: Tensor<2, Int>) -> Vec<i64> {
-    t.into_data().convert::<i64>().try_to_vec::<i64>().expect("int tensor")
-}
-
-fn host_floats(t: Tensor<3>) -> Vec<f32> {
-    t.into_data().convert::<f32>().try_to_vec::<f32>().expect("float tensor")
-}
-
 /// The paper's Fig. 3, right half: coarse proxies → fused fine features → candidate sets and
 /// their patches → masked point–pixel interaction → fine OT. The test-time selection of
 /// Eq. 13–14 is [`extract_correspondences`].
@@ -531,14 +524,14 @@ impl FineI2P {
         let (n, k) = (self.pt_sample_num, self.topk_proxy);
         // predicted candidates select and rank by the same scores: one host copy serves both
         let (select, rank) = match candidates {
-            Candidates::Predicted => (host_floats(coarse_scores.clone()), None),
+            Candidates::Predicted => (readback::floats(coarse_scores.clone()), None),
             Candidates::GroundTruth { scores_gt, num_map } => {
-                (host_floats(scores_gt.clone()), Some(host_floats(num_map.clone())))
+                (readback::floats(scores_gt.clone()), Some(readback::floats(num_map.clone())))
             }
         };
         let rank = rank.as_deref().unwrap_or(&select);
-        let pt2node = host_ints(input.coarse.pt2node.clone());
-        let node2proxy = host_ints(input.coarse.node2proxy.clone());
+        let pt2node = readback::ints(input.coarse.pt2node.clone());
+        let node2proxy = readback::ints(input.coarse.node2proxy.clone());
         let num_pts = pt2node.len() / b;
         let num_nodes = node2proxy.len() / b;
         let sets: Vec<PointSets> = (0..b)

@@ -1,0 +1,94 @@
+//! Training on a GPU backend equals training on flex: `configs/test-tiny.toml`'s coarse and
+//! fine stages for a few steps on each backend, from the same weights (drawn on the host) and
+//! the same batches, give the same losses and the same device → host reads per step. Behind
+//! the `wgpu` or `cuda` feature; the backend is `CFI2P_GPU_BACKEND` (default: the one compiled
+//! in, wgpu first). Without a GPU, wgpu runs on Mesa's software Vulkan driver (lavapipe); with
+//! no device the test skips with one line:
+//!
+//! ```sh
+//! apt-get install -y --no-install-recommends mesa-vulkan-drivers libvulkan1
+//! cargo test --release -p cfi2p-tests --features wgpu --test gpu_training
+//! ```
+#![cfg(any(feature = "wgpu", feature = "cuda"))]
+
+use std::path::{Path, PathBuf};
+
+use cfi2p_model::Backend;
+use cfi2p_train::ExperimentConfig;
+use cfi2p_train::report::read_jsonl;
+use cfi2p_train::trainer::{StageOutcome, TrainOptions, create_run, train_coarse, train_fine};
+
+/// f32 losses of two backends with different reduction orders, after a few Adam steps: Adam
+/// divides by √v, so a gradient entry near zero moves its weight by ~lr whatever its rounding,
+/// and the losses drift apart by more than one forward's 1e-6.
+const LOSS_REL_TOLERANCE: f32 = 1e-3;
+
+const QUIET: TrainOptions =
+    TrainOptions { stop_after_step: None, quiet: true, nan_at_steps: Vec::new() };
+
+fn run(backend: Backend) -> (PathBuf, StageOutcome, StageOutcome) {
+    let root = cfi2p_testkit::workspace_root();
+    let file = root.join("configs/test-tiny.toml");
+    let mut config = ExperimentConfig::from_file(&file).unwrap();
+    let out = std::env::temp_dir().join(format!("cfi2p-gpu-{backend}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    config.output.dir = out;
+    config.train.coarse.epochs = 2; // 4 steps of batch 2
+    let run = create_run(&config, &file).unwrap();
+    let coarse = train_coarse(&run, backend, &QUIET).unwrap();
+    let fine = train_fine(&run, backend, &QUIET).unwrap();
+    (run, coarse, fine)
+}
+
+/// `(stage, step, host reads)` of every train line.
+fn host_reads(run: &Path) -> Vec<(String, usize, Option<u64>)> {
+    let lines = read_jsonl(&run.join("metrics.jsonl")).unwrap();
+    lines
+        .into_iter()
+        .filter(|l| l.kind == "train")
+        .map(|l| (l.stage, l.step, l.host_reads))
+        .collect()
+}
+
+fn assert_close(stage: &str, flex: &[(usize, f32)], gpu: &[(usize, f32)]) {
+    assert_eq!(flex.len(), gpu.len(), "{stage}: steps");
+    assert!(!flex.is_empty(), "{stage}: no steps ran");
+    for ((step, a), (step_g, b)) in flex.iter().zip(gpu) {
+        assert_eq!(step, step_g);
+        let rel = (a - b).abs() / a.abs().max(1e-6);
+        eprintln!("{stage} step {step}: flex {a:.6} gpu {b:.6} (relative {rel:.2e})");
+        assert!(rel <= LOSS_REL_TOLERANCE, "{stage} step {step}: {a} vs {b}");
+    }
+}
+
+/// The GPU backend under test: `CFI2P_GPU_BACKEND`, else the one compiled in.
+fn gpu_backend() -> Backend {
+    match std::env::var("CFI2P_GPU_BACKEND") {
+        Ok(name) => name.parse().expect("CFI2P_GPU_BACKEND: wgpu or cuda"),
+        Err(_) if Backend::Wgpu.is_compiled() => Backend::Wgpu,
+        Err(_) => Backend::Cuda,
+    }
+}
+
+#[test]
+fn tiny_coarse_and_fine_steps_on_the_gpu_match_flex() {
+    let gpu = gpu_backend();
+    if let Err(e) = gpu.device() {
+        eprintln!(
+            "skipping: {e} (for wgpu on lavapipe: apt-get install mesa-vulkan-drivers libvulkan1)"
+        );
+        return;
+    }
+    let (run_flex, coarse_flex, fine_flex) = run(Backend::Flex);
+    let (run_gpu, coarse_gpu, fine_gpu) = run(gpu);
+    assert_close("coarse", &coarse_flex.train_losses, &coarse_gpu.train_losses);
+    assert_close("fine", &fine_flex.train_losses, &fine_gpu.train_losses);
+    let (reads_flex, reads_gpu) = (host_reads(&run_flex), host_reads(&run_gpu));
+    eprintln!("host reads per step: flex {reads_flex:?}, {gpu} {reads_gpu:?}");
+    assert!(reads_flex.iter().all(|(_, _, r)| r.is_some_and(|r| r > 0)));
+    // the GPU runs the reference compositions where flex has host kernels: neither may read more
+    assert_eq!(reads_flex, reads_gpu, "device → host reads per step differ");
+    for run in [run_flex, run_gpu] {
+        std::fs::remove_dir_all(run.parent().unwrap()).ok();
+    }
+}
