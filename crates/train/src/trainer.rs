@@ -334,7 +334,14 @@ fn init_on_host<M: Module>(
 ) -> M {
     host.seed(seed);
     let model = init(host);
-    if host == device { model } else { model.to_device(device) }
+    // Burn initializes parameters lazily, and moving a parameter that is not initialized yet
+    // retargets its initializer to the new device (whose generator draws other weights) unless
+    // a clone shares it: the clone makes every parameter initialize here, on the host, in
+    // module order, and only then move (`fork`: as leaves of the new device's graph).
+    let shared = model.clone();
+    let model = model.fork(device);
+    drop(shared);
+    model
 }
 
 fn stage_config(config: &ExperimentConfig, kind: StageKind) -> (&StageConfig, &StepLrConfig) {
