@@ -14,9 +14,7 @@
 
 use std::time::Instant;
 
-use burn::grad_clipping::GradientClippingConfig;
-use burn::optim::decay::WeightDecayConfig;
-use burn::optim::{AdamConfig, GradientsParams};
+use burn::optim::GradientsParams;
 use burn::prelude::*;
 use burn::tensor::Distribution;
 use cfi2p_kernels::readback::{self, Readbacks};
@@ -126,13 +124,9 @@ fn main() {
     }
 }
 
+/// The trainer's optimiser with the official settings (Adam, L2 1e-6, clipping 1.0, ε 1e-8).
 fn adam() -> burn::optim::ModuleOptimizer {
-    AdamConfig::new()
-        .with_beta_1(0.9)
-        .with_beta_2(0.99)
-        .with_weight_decay(Some(WeightDecayConfig::new(1e-6)))
-        .with_grad_clipping(Some(GradientClippingConfig::Value(1.0)))
-        .init()
+    cfi2p_train::trainer::optimizer(&cfi2p_train::config::OptimizerConfig::default())
 }
 
 /// `b` copies of a one-sample input, on `device`.

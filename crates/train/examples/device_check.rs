@@ -11,7 +11,7 @@
 //! A backend that is compiled in but has no working device writes `"available": false` and
 //! the runtime's reason, and exits 0: the script records it and goes on.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::{Context, Result, bail};
@@ -121,12 +121,8 @@ fn check(args: &Args) -> Result<Value> {
         "host_reads_per_step": reads,
         "device_memory_after": memory_after,
     });
-    remove_run(&out);
+    std::fs::remove_dir_all(&out).ok();
     Ok(result)
-}
-
-fn remove_run(dir: &Path) {
-    std::fs::remove_dir_all(dir).ok();
 }
 
 fn main() -> Result<()> {
