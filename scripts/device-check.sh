@@ -12,7 +12,9 @@
 #     medians after a warm-up; skipped with --quick);
 #   - 100 coarse steps of configs/kitti-seq04.toml through the trainer: samples/s, the loss
 #     trend, device -> host reads per step, device memory (--quick: 4 steps of test-tiny);
-#   - the data-parallel equivalence test where >= 2 devices exist (recorded as not built yet).
+#   - the data-parallel tests (tests/tests/data_parallel.rs): the one-device data-parallel path
+#     against the plain loop on every backend; with >= 2 cuda devices, two replicas against one
+#     device and a two-device run that checkpoints once and resumes.
 # Everything it does is written to OUT.json, including what failed, timed out or was skipped
 # and why; the script itself exits 0 unless it cannot write OUT.json. Nothing needs a GPU:
 # on a machine without one, wgpu runs on lavapipe (apt-get install mesa-vulkan-drivers
@@ -95,6 +97,7 @@ n_cuda_devices=$(grep -c '^GPU [0-9]' "$work/nvidia-smi.txt" || true)
 export CFI2P_SHARED=${CFI2P_SHARED:-$(cd .. && pwd)/shared}
 steps_json=()
 backends_json=()
+dp_json=()
 
 # CFI2P_DEVICE_CHECK_BACKENDS narrows the list (e.g. "wgpu" where cuda is known not to build)
 for backend in ${CFI2P_DEVICE_CHECK_BACKENDS:-wgpu cuda}; do
@@ -138,6 +141,12 @@ for backend in ${CFI2P_DEVICE_CHECK_BACKENDS:-wgpu cuda}; do
     run_step "training-test-$backend" 180 "${base[@]}" --test gpu_training
     steps_json+=("$(record "training-test-$backend")")
 
+    # the data-parallel path with one device against the plain loop; with >= 2 cuda
+    # devices also the two-replica step against one device, and a two-device run + resume
+    run_step "data-parallel-$backend" 180 "${base[@]}" --test data_parallel -- --nocapture
+    steps_json+=("$(record "data-parallel-$backend")")
+    dp_json+=("$(printf '"%s":{"status":"%s","seconds":%s}' "$backend" "$step_status" "$step_seconds")")
+
     bench=null
     if ! $quick; then
         run_step "bench-$backend" 240 "$examples/bench" --backend "$backend" --train-batches 1,8 --runs 3
@@ -147,11 +156,9 @@ for backend in ${CFI2P_DEVICE_CHECK_BACKENDS:-wgpu cuda}; do
     backends_json+=("$(printf '"%s":{"built":true,"train":%s,"bench":%s}' "$backend" "$train" "$bench")")
 done
 
-if (( n_cuda_devices >= 2 )); then
-    dp='{"devices":'$n_cuda_devices',"status":"not run: data-parallel training (issue 14 section 4) is not built yet"}'
-else
-    dp='{"devices":'$n_cuda_devices',"status":"not run: fewer than 2 CUDA devices, and data-parallel training is not built yet"}'
-fi
+# which tests of data_parallel.rs ran on the hardware: the two-device ones need >= 2 cuda
+# devices and skip (one line in the step's tail) otherwise
+dp='{"cuda_devices":'$n_cuda_devices',"two_device_tests":"'$( (( n_cuda_devices >= 2 )) && echo run || echo "skipped: fewer than 2 cuda devices")'","by_backend":{'$(IFS=,; echo "${dp_json[*]}")'}}'
 
 join() { local IFS=,; echo "$*"; }
 {

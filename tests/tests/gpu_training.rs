@@ -14,6 +14,7 @@
 use std::path::{Path, PathBuf};
 
 use cfi2p_model::Backend;
+use cfi2p_testkit::model::gpu_backend;
 use cfi2p_train::ExperimentConfig;
 use cfi2p_train::report::read_jsonl;
 use cfi2p_train::trainer::{StageOutcome, TrainOptions, create_run, train_coarse, train_fine};
@@ -58,15 +59,6 @@ fn assert_close(stage: &str, flex: &[(usize, f32)], gpu: &[(usize, f32)]) {
         let rel = (a - b).abs() / a.abs().max(1e-6);
         eprintln!("{stage} step {step}: flex {a:.6} gpu {b:.6} (relative {rel:.2e})");
         assert!(rel <= LOSS_REL_TOLERANCE, "{stage} step {step}: {a} vs {b}");
-    }
-}
-
-/// The GPU backend under test: `CFI2P_GPU_BACKEND`, else the one compiled in.
-fn gpu_backend() -> Backend {
-    match std::env::var("CFI2P_GPU_BACKEND") {
-        Ok(name) => name.parse().expect("CFI2P_GPU_BACKEND: wgpu or cuda"),
-        Err(_) if Backend::Wgpu.is_compiled() => Backend::Wgpu,
-        Err(_) => Backend::Cuda,
     }
 }
 

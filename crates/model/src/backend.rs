@@ -40,6 +40,58 @@ pub enum BackendError {
         /// What the runtime said.
         reason: String,
     },
+    /// A device index the backend does not have (the CPU backends have only 0).
+    #[error("backend `{backend}` has no device {index} (only {backend}:0)")]
+    NoSuchIndex {
+        /// The backend.
+        backend: Backend,
+        /// The index asked for.
+        index: usize,
+    },
+    /// A device name that is not `backend` or `backend:index`.
+    #[error("device `{0}` is not `backend` or `backend:index` (e.g. `cuda:1`)")]
+    BadDevice(String),
+}
+
+/// One device of a device list (`[train] devices`): `cuda:1`, `wgpu:0`, `flex` (index 0).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct DeviceSpec {
+    /// The backend.
+    pub backend: Backend,
+    /// The hardware index.
+    pub index: usize,
+}
+
+impl DeviceSpec {
+    /// Creates and probes the device.
+    pub fn device(self) -> Result<Device, BackendError> {
+        self.backend.device_at(self.index)
+    }
+}
+
+impl fmt::Display for DeviceSpec {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        write!(f, "{}:{}", self.backend, self.index)
+    }
+}
+
+impl FromStr for DeviceSpec {
+    type Err = BackendError;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let (name, index) = match s.trim().split_once(':') {
+            Some((name, index)) => {
+                let index = index.parse().map_err(|_| BackendError::BadDevice(s.to_string()))?;
+                (name, index)
+            }
+            None => (s.trim(), 0),
+        };
+        let backend = name.parse()?;
+        if index > 0 && matches!(backend, Backend::Flex | Backend::Ndarray) {
+            return Err(BackendError::NoSuchIndex { backend, index });
+        }
+        Ok(DeviceSpec { backend, index })
+    }
 }
 
 impl Backend {
@@ -54,6 +106,12 @@ impl Backend {
             Backend::Wgpu => "wgpu",
             Backend::Cuda => "cuda",
         }
+    }
+
+    /// Whether Burn implements collectives (`all_reduce`) for this backend: only CubeCL's CUDA
+    /// runtime does, over NCCL. wgpu answers "no device transport"; the CPU backends have none.
+    pub fn has_collectives(self) -> bool {
+        self == Backend::Cuda
     }
 
     /// Whether this backend's cargo feature is compiled into this build.
@@ -72,14 +130,23 @@ impl Backend {
     /// or its driver gets [`BackendError::Unavailable`] here rather than a panic deep inside
     /// the first layer.
     pub fn device(self) -> Result<Device, BackendError> {
-        let device = self.create()?;
+        self.device_at(0)
+    }
+
+    /// The device with this hardware index (`cuda:1`, `wgpu:1`); the CPU backends have only
+    /// index 0. Probed like [`Backend::device`].
+    pub fn device_at(self, index: usize) -> Result<Device, BackendError> {
+        let device = self.create(index)?;
         if matches!(self, Backend::Wgpu | Backend::Cuda) {
             probe(&device).map_err(|reason| BackendError::Unavailable { backend: self, reason })?;
         }
         Ok(device)
     }
 
-    fn create(self) -> Result<Device, BackendError> {
+    fn create(self, index: usize) -> Result<Device, BackendError> {
+        if index > 0 && matches!(self, Backend::Flex | Backend::Ndarray) {
+            return Err(BackendError::NoSuchIndex { backend: self, index });
+        }
         match self {
             #[cfg(feature = "flex")]
             Backend::Flex => Ok(Device::flex()),
@@ -88,9 +155,13 @@ impl Backend {
             // burn-ndarray is deprecated upstream; kept for comparison
             Backend::Ndarray => Ok(Device::ndarray()),
             #[cfg(feature = "wgpu")]
-            Backend::Wgpu => Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice)),
+            Backend::Wgpu => Ok(Device::wgpu(match index {
+                // the adapter wgpu itself prefers, as before device lists existed
+                0 => burn::tensor::DeviceKind::DefaultDevice,
+                i => burn::tensor::DeviceKind::DiscreteGpu(i),
+            })),
             #[cfg(feature = "cuda")]
-            Backend::Cuda => Ok(Device::cuda(0usize)),
+            Backend::Cuda => Ok(Device::cuda(index)),
             #[allow(unreachable_patterns)]
             other => Err(BackendError::NotCompiled(other)),
         }
@@ -150,6 +221,22 @@ mod tests {
         assert_eq!(" FLEX ".parse::<Backend>(), Ok(Backend::Flex));
         assert_eq!("cuda".parse::<Backend>(), Ok(Backend::Cuda));
         assert_eq!("rocm".parse::<Backend>(), Err(BackendError::Unknown("rocm".into())));
+    }
+
+    #[test]
+    fn device_specs_parse_with_and_without_an_index() {
+        let spec = |s: &str| s.parse::<DeviceSpec>();
+        assert_eq!(spec("cuda:1"), Ok(DeviceSpec { backend: Backend::Cuda, index: 1 }));
+        assert_eq!(spec(" wgpu "), Ok(DeviceSpec { backend: Backend::Wgpu, index: 0 }));
+        assert_eq!(spec("flex:0").unwrap().to_string(), "flex:0");
+        assert_eq!(
+            spec("flex:1"),
+            Err(BackendError::NoSuchIndex { backend: Backend::Flex, index: 1 })
+        );
+        assert_eq!(spec("cuda:x"), Err(BackendError::BadDevice("cuda:x".into())));
+        assert_eq!(spec("tpu:0"), Err(BackendError::Unknown("tpu".into())));
+        assert!(Backend::Cuda.has_collectives());
+        assert!(!Backend::Flex.has_collectives() && !Backend::Wgpu.has_collectives());
     }
 
     #[test]

@@ -31,7 +31,7 @@ pub mod trace;
 pub mod transformer;
 pub mod weights;
 
-pub use backend::Backend;
+pub use backend::{Backend, DeviceSpec};
 pub use coarse::{CoarseI2P, CoarseI2PConfig, CoarseOutput};
 pub use trace::{Tape, Traced};
 pub use weights::{LoadReport, StateDict, WeightError};

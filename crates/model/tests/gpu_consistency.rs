@@ -24,20 +24,12 @@ use cfi2p_model::fine::{
 };
 use cfi2p_model::weights::load_state_dict;
 use cfi2p_model::{Backend, Traced};
+use cfi2p_testkit::model::gpu_backend;
 use cfi2p_testkit::model::{node2proxy, parity_file, random_fine_input, tiny_fine_config};
 
 /// f32 on two backends with different reduction orders, through 2 attention blocks, the
 /// point hierarchy and 10 Sinkhorn iterations: relative to each tensor's largest value.
 const BACKEND_REL_TOLERANCE: f32 = 1e-4;
-
-/// The GPU backend under test: `CFI2P_GPU_BACKEND`, else the one compiled in.
-fn gpu_backend() -> Backend {
-    match std::env::var("CFI2P_GPU_BACKEND") {
-        Ok(name) => name.parse().expect("CFI2P_GPU_BACKEND: wgpu or cuda"),
-        Err(_) if Backend::Wgpu.is_compiled() => Backend::Wgpu,
-        Err(_) => Backend::Cuda,
-    }
-}
 
 fn gpu_device() -> Option<Device> {
     let backend = gpu_backend();

@@ -11,6 +11,17 @@ use cfi2p_model::fine::{FineI2PConfig, FineInput};
 
 use crate::parity_dir;
 
+/// The GPU backend under test in the GPU tests: `CFI2P_GPU_BACKEND` (`wgpu` or `cuda`), else
+/// the one compiled in (wgpu first).
+pub fn gpu_backend() -> cfi2p_model::Backend {
+    use cfi2p_model::Backend;
+    match std::env::var("CFI2P_GPU_BACKEND") {
+        Ok(name) => name.parse().expect("CFI2P_GPU_BACKEND: wgpu or cuda"),
+        Err(_) if Backend::Wgpu.is_compiled() => Backend::Wgpu,
+        Err(_) => Backend::Cuda,
+    }
+}
+
 /// Every float tensor of a module (parameters and BatchNorm statistics): its dotted path,
 /// its parameter id and its values as bits.
 fn float_tensors<M: Module>(module: &M) -> Vec<(String, String, Vec<u32>)> {

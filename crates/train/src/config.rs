@@ -22,6 +22,7 @@ use cfi2p_data::config::DataConfig;
 use cfi2p_data::kitti::Split;
 use cfi2p_geometry::metrics::MetricThresholds;
 use cfi2p_geometry::pnp::{PnpMethod, RansacParams};
+use cfi2p_model::DeviceSpec;
 use cfi2p_model::fine::{CountRule, FineI2PConfig};
 use cfi2p_supervision::{PatchGrid, SupervisionConfig};
 use serde::{Deserialize, Serialize};
@@ -270,10 +271,37 @@ pub struct TrainSection {
     /// A step whose loss or gradients are NaN or infinite is skipped (no update of weights,
     /// BatchNorm statistics or optimiser); this many in a row stop the run with an error.
     pub max_nonfinite_in_a_row: usize,
+    /// Data-parallel training: one replica per device (`["cuda:0", "cuda:1"]`), each on a
+    /// disjoint shard of every batch, gradients averaged with Burn's `all_reduce` (module
+    /// `parallel`). Empty (the default): the single device of `--backend`. Every entry must be
+    /// of the `--backend` backend; two or more need a backend with collectives (cuda), and
+    /// each stage's batch size a multiple of their count.
+    pub devices: Vec<String>,
     /// Coarse stage.
     pub coarse: StageConfig,
     /// Fine stage.
     pub fine: StageConfig,
+}
+
+impl TrainSection {
+    /// `devices`, parsed: all of one backend, each named once.
+    pub fn device_specs(&self) -> Result<Vec<DeviceSpec>, String> {
+        let mut specs: Vec<DeviceSpec> = Vec::with_capacity(self.devices.len());
+        for name in &self.devices {
+            let spec: DeviceSpec = name.parse().map_err(|e| format!("train.devices: {e}"))?;
+            if let Some(first) = specs.first().filter(|f| f.backend != spec.backend) {
+                return Err(format!(
+                    "train.devices: `{name}` is not a {} device like `{first}` (one backend per run)",
+                    first.backend
+                ));
+            }
+            if specs.contains(&spec) {
+                return Err(format!("train.devices: `{spec}` is listed twice"));
+            }
+            specs.push(spec);
+        }
+        Ok(specs)
+    }
 }
 
 impl Default for TrainSection {
@@ -281,6 +309,7 @@ impl Default for TrainSection {
         Self {
             seed: 2023,
             max_nonfinite_in_a_row: 5,
+            devices: Vec::new(),
             coarse: StageConfig {
                 epochs: 60,
                 batch_size: 8,
@@ -505,6 +534,21 @@ impl ExperimentConfig {
                 return Err(format!("{name}.eval_every_steps must be ≥ 1"));
             }
         }
+        let devices = self.train.device_specs()?;
+        if !devices.is_empty() {
+            for (name, stage) in
+                [("train.coarse", &self.train.coarse), ("train.fine", &self.train.fine)]
+            {
+                if !stage.batch_size.is_multiple_of(devices.len()) {
+                    return Err(format!(
+                        "{name}.batch_size = {} is not a multiple of the {} train.devices: every \
+                         device gets an equal shard of each batch",
+                        stage.batch_size,
+                        devices.len()
+                    ));
+                }
+            }
+        }
         if self.train.max_nonfinite_in_a_row == 0 {
             return Err("train.max_nonfinite_in_a_row must be ≥ 1".into());
         }
@@ -629,6 +673,34 @@ mod tests {
         assert_eq!(with("fine", "5").unwrap().train.fine.eval_every_steps, Some(5));
         assert!(with("fine", "0").unwrap_err().contains("eval_every_steps"));
         assert!(with("coarse", "5").unwrap_err().contains("[train.fine]"));
+    }
+
+    #[test]
+    fn device_lists_are_checked_when_the_config_is_read() {
+        const STAGE: &str = "epochs = 1\nval_batch_size = 1\nval_every_steps = 1\n";
+        let with = |devices: &str| {
+            ExperimentConfig::from_toml(&format!(
+                "{MINIMAL}[train]\ndevices = {devices}\n[train.coarse]\n{STAGE}batch_size = 4\n\
+                 [train.fine]\n{STAGE}batch_size = 2\n"
+            ))
+        };
+        let c = with(r#"["cuda:0", "cuda:1"]"#).unwrap();
+        let specs = c.train.device_specs().unwrap();
+        assert_eq!(specs.iter().map(|d| d.to_string()).collect::<Vec<_>>(), ["cuda:0", "cuda:1"]);
+        assert!(
+            ExperimentConfig::from_toml(MINIMAL).unwrap().train.device_specs().unwrap().is_empty()
+        );
+        let e = with(r#"["cuda:0", "cuda:1", "cuda:2"]"#).unwrap_err();
+        assert!(
+            e.contains("train.coarse.batch_size = 4") && e.contains("multiple of the 3"),
+            "{e}"
+        );
+        let e = with(r#"["cuda:0", "wgpu:1"]"#).unwrap_err();
+        assert!(e.contains("`wgpu:1` is not a cuda device"), "{e}");
+        let e = with(r#"["cuda:1", "cuda:1"]"#).unwrap_err();
+        assert!(e.contains("`cuda:1` is listed twice"), "{e}");
+        let e = with(r#"["cuda:one"]"#).unwrap_err();
+        assert!(e.contains("train.devices") && e.contains("cuda:one"), "{e}");
     }
 
     #[test]

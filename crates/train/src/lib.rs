@@ -8,6 +8,7 @@
 //! - [`stage`]: the coarse and fine losses of a batch.
 //! - [`trainer`]: our own loop, checkpoints ([`checkpoint`]) and exact resume; [`finite`]
 //!   names what made a skipped step non-finite.
+//! - [`parallel`]: data-parallel training over a device list (Burn's `all_reduce`).
 //! - [`eval`]: the test protocol and the paper's tables.
 //! - [`register`]: one image + one cloud → pose and overlay.
 //! - [`report`]: progress bars / log lines, `metrics.jsonl`, loss curves.
@@ -20,6 +21,7 @@ pub mod error;
 pub mod eval;
 pub mod export;
 pub mod finite;
+pub mod parallel;
 pub mod register;
 pub mod report;
 pub mod source;

@@ -29,6 +29,7 @@ use cfi2p_data::kitti::Split;
 use cfi2p_kernels::readback;
 use cfi2p_model::fine::{FineI2P, FineI2PConfig};
 use cfi2p_model::{Backend, CoarseI2P, CoarseI2PConfig};
+use cfi2p_supervision::Reduction;
 use serde::{Deserialize, Serialize};
 
 use crate::batch::{Cfi2pBatcher, TrainBatch};
@@ -37,6 +38,7 @@ use crate::config::{BestCheckpoint, ExperimentConfig, OptimizerConfig, StageConf
 use crate::error::{Result, TrainError};
 use crate::eval::{EvalRun, evaluate_model};
 use crate::finite::{non_finite_gradients, non_finite_input, sample_name};
+use crate::parallel::{Parallel, Shard, ValPart, rank_seed};
 use crate::report::{
     MetricRecord, Progress, RegistrationRecord, append_jsonl, append_registration, plot_losses,
     plot_registration,
@@ -214,8 +216,8 @@ pub fn open_source(config: &ExperimentConfig, split: Split) -> Result<SampleSour
 }
 
 /// A model the loop can train.
-trait Trainable: Module + Sized {
-    type Cfg: Config;
+pub(crate) trait Trainable: Module + Sized {
+    type Cfg: Config + Sync;
     const KIND: StageKind;
     /// The loss of a batch and the fine candidate count (fine only).
     fn loss(
@@ -225,6 +227,9 @@ trait Trainable: Module + Sized {
         training: bool,
         seed: u64,
     ) -> Result<(Tensor<1>, Option<usize>)>;
+    /// How the loss reduces over the batch: the shards of a data-parallel step combine the
+    /// same way.
+    fn reduction(config: &ExperimentConfig) -> Reduction;
     /// The model as a whole FineI2P, which registers (the coarse stage alone does not).
     fn as_fine(&self) -> Option<&FineI2P> {
         None
@@ -243,6 +248,9 @@ impl Trainable for CoarseI2P {
     ) -> Result<(Tensor<1>, Option<usize>)> {
         Ok((coarse_loss(self, batch, &config.supervision)?, None))
     }
+    fn reduction(config: &ExperimentConfig) -> Reduction {
+        config.supervision.loss.coarse_reduction
+    }
 }
 
 impl Trainable for FineI2P {
@@ -258,6 +266,9 @@ impl Trainable for FineI2P {
         let (loss, l) = fine_loss(self, batch, &config.supervision, training, seed)?;
         Ok((loss, Some(l)))
     }
+    fn reduction(config: &ExperimentConfig) -> Reduction {
+        config.supervision.loss.fine_reduction
+    }
     fn as_fine(&self) -> Option<&FineI2P> {
         Some(self)
     }
@@ -271,10 +282,12 @@ pub fn train_coarse(
 ) -> Result<StageOutcome> {
     let config = open_run(run_dir)?;
     let model_cfg = config.model_config().map_err(TrainError::Other)?.coarse;
-    let device = backend.device()?.autodiff();
+    let target = Target::of(&config, backend)?;
     let host = host_device()?;
-    let init = |c: &CoarseI2PConfig| init_on_host(&host, &device, config.train.seed, |d| c.init(d));
-    run_stage::<CoarseI2P>(run_dir, &config, &model_cfg, (&device, backend), init, 0.0, options)
+    let init = |c: &CoarseI2PConfig, device: &Device| {
+        Ok(init_on_host(&host, device, config.train.seed, |d| c.init(d)))
+    };
+    run_stage::<CoarseI2P>(run_dir, &config, &model_cfg, &target, init, 0.0, options)
 }
 
 /// Trains (or resumes) the fine stage: the coarse stage's best checkpoint is loaded into the
@@ -286,21 +299,21 @@ pub fn train_fine(
 ) -> Result<StageOutcome> {
     let config = open_run(run_dir)?;
     let model_cfg = config.model_config().map_err(TrainError::Other)?;
-    let device = backend.device()?.autodiff();
+    let target = Target::of(&config, backend)?;
     let host = host_device()?;
     let coarse_dir = run_dir.join(StageKind::Coarse.name());
-    let init = |c: &FineI2PConfig| init_on_host(&host, &device, config.train.seed, |d| c.init(d));
     let ckpt = checkpoint::resolve(&coarse_dir).map_err(|_| {
         TrainError::checkpoint(&coarse_dir, "no coarse checkpoint: train the coarse stage first")
     })?;
-    let (coarse, _) =
-        checkpoint::load_model(&ckpt, Some(&model_cfg.coarse), |c: &CoarseI2PConfig| {
-            c.init(&device)
-        })?;
-    let init_fine = move |c: &FineI2PConfig| {
-        let mut model = init(c);
-        model.coarse_model = coarse.clone();
-        model
+    // each replica loads the frozen coarse network onto its own device
+    let init_fine = |c: &FineI2PConfig, device: &Device| {
+        let mut model = init_on_host(&host, device, config.train.seed, |d| c.init(d));
+        let (coarse, _) =
+            checkpoint::load_model(&ckpt, Some(&model_cfg.coarse), |c: &CoarseI2PConfig| {
+                c.init(device)
+            })?;
+        model.coarse_model = coarse;
+        Ok(model)
     };
     // the run's wall-time count continues from the coarse stage's last checkpoint
     let coarse_elapsed_s = checkpoint::read_pointer(&coarse_dir.join(LAST))
@@ -310,11 +323,47 @@ pub fn train_fine(
         run_dir,
         &config,
         &model_cfg,
-        (&device, backend),
+        &target,
         init_fine,
         coarse_elapsed_s,
         options,
     )
+}
+
+/// Where a stage trains: the `--backend` device, or the config's device list (data-parallel,
+/// [`crate::parallel`]).
+pub(crate) enum Target {
+    /// One device, the plain loop.
+    Single(Device, Backend),
+    /// One replica per device (autodiff devices), possibly only one.
+    Parallel(Vec<Device>, Backend),
+}
+
+impl Target {
+    /// The devices of `[train] devices`, which must be of `backend`, or `backend`'s device.
+    fn of(config: &ExperimentConfig, backend: Backend) -> Result<Self> {
+        let specs = config.train.device_specs().map_err(TrainError::Other)?;
+        if specs.is_empty() {
+            return Ok(Target::Single(backend.device()?.autodiff(), backend));
+        }
+        if let Some(other) = specs.iter().find(|d| d.backend != backend) {
+            return Err(TrainError::Other(format!(
+                "train.devices lists `{other}` but the run's backend is `{backend}` (--backend)"
+            )));
+        }
+        if specs.len() > 1 && !backend.has_collectives() {
+            return Err(TrainError::Other(format!(
+                "train.devices: data-parallel training over {} devices needs Burn's collectives \
+                 (all_reduce), which only the cuda backend implements (not `{backend}`)",
+                specs.len()
+            )));
+        }
+        let devices = specs
+            .iter()
+            .map(|d| d.device().map(|d| d.autodiff()))
+            .collect::<std::result::Result<Vec<_>, _>>()?;
+        Ok(Target::Parallel(devices, backend))
+    }
 }
 
 /// The device fresh weights are drawn on: flex with autodiff, whatever the run's backend.
@@ -332,6 +381,9 @@ fn init_on_host<M: Module>(
     seed: u64,
     init: impl FnOnce(&Device) -> M,
 ) -> M {
+    // replicas are created on their own threads: one draw at a time from the host's generator
+    static HOST_DRAWS: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _one_at_a_time = HOST_DRAWS.lock().unwrap_or_else(|e| e.into_inner());
     host.seed(seed);
     let model = init(host);
     // Burn initializes parameters lazily, and moving a parameter that is not initialized yet
@@ -351,21 +403,22 @@ fn stage_config(config: &ExperimentConfig, kind: StageKind) -> (&StageConfig, &S
     }
 }
 
-/// Loads training batches on a background thread (rayon inside), one step ahead.
-fn prefetch(
+/// Loads training batches on a background thread (rayon inside), one step ahead: of each
+/// batch, only `shard`'s samples (the whole batch for [`Shard::ALL`]).
+pub(crate) fn prefetch(
     dataset: &SampleSource,
     data_seed: u64,
     batch_size: usize,
     steps_per_epoch: usize,
-    from: (usize, usize),
-    count: usize,
+    (from, count): ((usize, usize), usize),
+    shard: Shard,
     tx: mpsc::SyncSender<Result<Vec<Sample>>>,
 ) {
     let (mut epoch, mut b) = from;
     let mut order = epoch_order(dataset.len(), data_seed, epoch as u64);
     for _ in 0..count {
-        let indices = &order[b * batch_size..(b + 1) * batch_size];
-        let samples = dataset.get_many(indices, epoch as u64);
+        let batch = &order[b * batch_size..(b + 1) * batch_size];
+        let samples = dataset.get_many(shard.of_batch(batch), epoch as u64);
         if tx.send(samples).is_err() {
             return;
         }
@@ -378,31 +431,30 @@ fn prefetch(
 }
 
 /// What a stage's loop reads and never changes: the config, the data, where records go.
-struct StageRun<'a> {
-    config: &'a ExperimentConfig,
-    kind: StageKind,
-    stage: &'a StageConfig,
+pub(crate) struct StageRun<'a> {
+    pub(crate) config: &'a ExperimentConfig,
+    pub(crate) kind: StageKind,
+    pub(crate) stage: &'a StageConfig,
     schedule: &'a StepLrConfig,
-    device: &'a Device,
     backend: Backend,
     batcher: Cfi2pBatcher,
     val_set: SampleSource,
     /// The evaluation split, when the stage runs the test protocol as it trains.
     eval_set: Option<Dataset>,
     run_dir: &'a Path,
-    stage_dir: PathBuf,
+    pub(crate) stage_dir: PathBuf,
     metrics: PathBuf,
-    steps_per_epoch: usize,
+    pub(crate) steps_per_epoch: usize,
     total: usize,
     quiet: bool,
 }
 
 impl<'a> StageRun<'a> {
     /// The stage's settings and data for a train split of `train_len` samples.
-    fn open(
+    pub(crate) fn open(
         config: &'a ExperimentConfig,
         kind: StageKind,
-        (device, backend): (&'a Device, Backend),
+        backend: Backend,
         run_dir: &'a Path,
         train_len: usize,
         options: &TrainOptions,
@@ -425,7 +477,6 @@ impl<'a> StageRun<'a> {
             kind,
             stage,
             schedule,
-            device,
             backend,
             batcher: batcher(config)?,
             val_set: open_source(config, Split::Val)?,
@@ -439,14 +490,8 @@ impl<'a> StageRun<'a> {
         })
     }
 
-    /// The model, optimizer and loop state of the stage's last checkpoint, or fresh ones
-    /// (`true` when fresh).
-    fn resume_or_start<M: Trainable>(
-        &self,
-        model_cfg: &M::Cfg,
-        init: &impl Fn(&M::Cfg) -> M,
-        start_elapsed_s: f64,
-    ) -> Result<(M, ModuleOptimizer, LoopState, bool)> {
+    /// The loop state of the stage's last checkpoint and its folder, or a fresh state (`None`).
+    pub(crate) fn start_state(&self, start_elapsed_s: f64) -> Result<(LoopState, Option<PathBuf>)> {
         let last = self.stage_dir.join(LAST);
         let seed = self.config.train.seed;
         if !last.is_file() {
@@ -461,29 +506,45 @@ impl<'a> StageRun<'a> {
                 elapsed_s: start_elapsed_s,
                 nonfinite_in_a_row: 0,
             };
-            return Ok((init(model_cfg), optimizer(&self.config.optimizer), state, true));
+            return Ok((state, None));
         }
         let dir = self.stage_dir.join(checkpoint::read_pointer(&last)?.dir);
-        let (model, _) = checkpoint::load_model(&dir, Some(model_cfg), |c: &M::Cfg| init(c))?;
-        let (optim, state) =
-            checkpoint::load_training_state(&dir, optimizer(&self.config.optimizer))?;
+        let state = checkpoint::load_state(&dir)?;
         if state.seed != seed || state.stage != self.kind.name() {
             return Err(TrainError::checkpoint(&last, "loop state of another stage or seed"));
         }
-        Ok((model, optim, state, false))
+        Ok((state, Some(dir)))
     }
 
-    /// Validates, logs and records the loss, and returns whether this model is the new best
-    /// (always, with `best = "last"`).
-    fn validation_point<M: Trainable>(
+    /// A replica on `device`: the model and optimizer of checkpoint `from`, or fresh ones.
+    pub(crate) fn load_replica<M: Trainable>(
         &self,
-        model: &M,
+        model_cfg: &M::Cfg,
+        init: &impl Fn(&M::Cfg, &Device) -> Result<M>,
+        from: Option<&Path>,
+        device: &Device,
+    ) -> Result<(M, ModuleOptimizer)> {
+        let Some(dir) = from else {
+            return Ok((init(model_cfg, device)?, optimizer(&self.config.optimizer)));
+        };
+        // only the structure: every weight, the frozen coarse network's too, is the
+        // checkpoint's (whose architecture `load_model` checks is `model_cfg`)
+        let structure = init(model_cfg, device)?;
+        let (model, _) = checkpoint::load_model(dir, Some(model_cfg), |_: &M::Cfg| structure)?;
+        let (optim, _) = checkpoint::load_training_state(dir, optimizer(&self.config.optimizer))?;
+        Ok((model, optim))
+    }
+
+    /// Logs and records a validation (`(mean loss, batches without candidates)`) and returns
+    /// whether this model is the new best (always, with `best = "last"`).
+    fn validation_point(
+        &self,
+        (val, empty): (Option<f32>, usize),
         state: &mut LoopState,
         outcome: &mut StageOutcome,
         epoch: usize,
         progress: &Progress,
     ) -> Result<bool> {
-        let (val, empty) = self.validate(model)?;
         if !self.quiet {
             progress.println(&format!(
                 "{} step {} validation loss {}",
@@ -511,6 +572,36 @@ impl<'a> StageRun<'a> {
         Ok(better)
     }
 
+    /// The forward half of a training step on `device`: the batch's loss (a graph to
+    /// backpropagate) and what a skipped step reports. `rank` picks the replica's seed
+    /// ([`crate::parallel::rank_seed`]; rank 0's is the plain loop's).
+    pub(crate) fn forward_loss<M: Trainable>(
+        &self,
+        model: &M,
+        samples: Vec<Sample>,
+        state: &LoopState,
+        (device, rank): (&Device, usize),
+    ) -> Result<StepLoss> {
+        let names: Vec<String> = samples.iter().map(sample_name).collect();
+        let inputs = non_finite_input(&samples);
+        let batch = self.batcher.try_batch(samples, device)?;
+        let seed = rank_seed(step_seed(self.config.train.seed, self.kind, state.step), rank);
+        device.seed(seed);
+        let (loss, candidates) = model.loss(&batch, self.config, true, seed)?;
+        let value = readback::scalar(loss.clone());
+        Ok(StepLoss { loss, value, candidates, names, inputs })
+    }
+
+    /// The run's backend.
+    pub(crate) fn backend(&self) -> Backend {
+        self.backend
+    }
+
+    /// The learning rate of a step.
+    pub(crate) fn lr(&self, state: &LoopState) -> f64 {
+        self.schedule.lr_at(state.epoch)
+    }
+
     /// One optimizer step on a batch. A step whose loss or gradients are not finite changes
     /// nothing: the model comes back as it was, BatchNorm statistics included, and the
     /// optimiser is not stepped.
@@ -520,39 +611,37 @@ impl<'a> StageRun<'a> {
         optim: &mut ModuleOptimizer,
         state: &LoopState,
         samples: Vec<Sample>,
+        device: &Device,
     ) -> Result<(M, Step)> {
-        let names: Vec<String> = samples.iter().map(sample_name).collect();
-        let inputs = non_finite_input(&samples);
-        let batch = self.batcher.try_batch(samples, self.device)?;
-        let seed = step_seed(self.config.train.seed, self.kind, state.step);
-        self.device.seed(seed);
         // the forward updates the BatchNorm running statistics in place (shared by clones);
         // `valid()` copies them, and is otherwise only new handles on the same tensors
         let before = model.valid();
-        let (loss, l) = model.loss(&batch, self.config, true, seed)?;
-        let value = readback::scalar(loss.clone());
-        let skipped = |what: String| {
-            let inputs = inputs.map(|i| format!("; non-finite input: {i}")).unwrap_or_default();
-            Step::Skipped { what: format!("{what} in samples {}{inputs}", names.join(", ")) }
-        };
-        if !value.is_finite() {
-            return Ok((before.train(), skipped(format!("loss {value}"))));
+        let step = self.forward_loss(&model, samples, state, (device, 0))?;
+        if !step.value.is_finite() {
+            let what = step.skipped(format!("loss {}", step.value));
+            return Ok((before.train(), what));
         }
-        let lr = self.schedule.lr_at(state.epoch);
-        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        let grads = GradientsParams::from_grads(step.loss.backward(), &model);
         let bad = non_finite_gradients(&model, &grads);
         if !bad.is_empty() {
-            let what = format!("gradient of {} (loss {value})", list_head(&bad, 3));
-            return Ok((before.train(), skipped(what)));
+            let what = format!("gradient of {} (loss {})", list_head(&bad, 3), step.value);
+            return Ok((before.train(), step.skipped(what)));
         }
-        Ok((optim.step(lr, model, grads), Step::Done { loss: value, candidates: l, lr }))
+        let (loss, candidates, lr) = (step.value, step.candidates, self.lr(state));
+        Ok((optim.step(lr, model, grads), Step::Done { loss, candidates, lr }))
     }
 
-    /// The mean validation loss (`None` when no batch could be scored) and, for the fine stage,
-    /// how many batches had no candidates.
-    fn validate<M: Trainable>(&self, model: &M) -> Result<(Option<f32>, usize)> {
+    /// `shard`'s part of the validation: its batches' loss sum and count, and for the fine
+    /// stage how many had no candidates. [`ValPart::mean`] of the parts' sum is the mean over
+    /// all batches.
+    pub(crate) fn validate<M: Trainable>(
+        &self,
+        model: &M,
+        device: &Device,
+        shard: Shard,
+    ) -> Result<ValPart> {
         let eval = model.valid();
-        let inner = self.device.clone().inner();
+        let inner = device.clone().inner();
         let bs = self.stage.val_batch_size;
         let n = self.val_set.len();
         let mut batches = match self.kind {
@@ -562,7 +651,7 @@ impl<'a> StageRun<'a> {
         };
         batches = batches.min(self.stage.val_max_batches.unwrap_or(usize::MAX));
         let (mut sum, mut used, mut empty) = (0f64, 0usize, 0usize);
-        for v in 0..batches {
+        for v in (0..batches).filter(|&v| shard.owns_val_batch(v)) {
             let indices: Vec<usize> = (v * bs..((v + 1) * bs).min(n)).collect();
             let samples = self.val_set.get_many(&indices, 0)?;
             let batch = self.batcher.try_batch(samples, &inner)?;
@@ -575,7 +664,7 @@ impl<'a> StageRun<'a> {
             sum += readback::scalar(loss) as f64;
             used += 1;
         }
-        Ok(((used > 0).then(|| (sum / used as f64) as f32), empty))
+        Ok(ValPart { sum, used, empty })
     }
 
     /// Appends one line to `metrics.jsonl`.
@@ -609,7 +698,7 @@ impl<'a> StageRun<'a> {
     }
 
     /// Saves the model, optimizer and loop state, moving `last` (and `best` when asked).
-    fn checkpoint<M: Trainable>(
+    pub(crate) fn checkpoint<M: Trainable>(
         &self,
         model: &M,
         model_cfg: &M::Cfg,
@@ -624,7 +713,12 @@ impl<'a> StageRun<'a> {
 
     /// Runs the test protocol on the model (when this stage evaluates as it trains) and appends
     /// it to `registration.jsonl` and `registration.png`.
-    fn evaluate_registration<M: Trainable>(&self, model: &M, state: &LoopState) -> Result<()> {
+    pub(crate) fn evaluate_registration<M: Trainable>(
+        &self,
+        model: &M,
+        state: &LoopState,
+        device: &Device,
+    ) -> Result<()> {
         let (Some(dataset), Some(fine)) = (&self.eval_set, model.as_fine()) else {
             return Ok(());
         };
@@ -637,7 +731,7 @@ impl<'a> StageRun<'a> {
             quiet: true,
             keep_matches: false,
         };
-        let inner = self.device.clone().inner();
+        let inner = device.clone().inner();
         let (summary, _) = evaluate_model(&fine.valid(), self.config, &run, &inner)?;
         let (m, b) = (&summary.metrics, &summary.baselines);
         let record = RegistrationRecord {
@@ -660,8 +754,32 @@ impl<'a> StageRun<'a> {
     }
 }
 
+/// The forward half of a training step.
+pub(crate) struct StepLoss {
+    /// The loss, with its graph.
+    pub(crate) loss: Tensor<1>,
+    /// Its value.
+    pub(crate) value: f32,
+    /// The fine stage's candidates.
+    pub(crate) candidates: Option<usize>,
+    /// The batch's samples, named.
+    pub(crate) names: Vec<String>,
+    /// Its first non-finite input, if any.
+    pub(crate) inputs: Option<String>,
+}
+
+impl StepLoss {
+    /// The skipped step: `what` went non-finite, in these samples.
+    pub(crate) fn skipped(&self, what: String) -> Step {
+        let inputs = self.inputs.as_ref().map(|i| format!("; non-finite input: {i}"));
+        let what =
+            format!("{what} in samples {}{}", self.names.join(", "), inputs.unwrap_or_default());
+        Step::Skipped { what }
+    }
+}
+
 /// What a training step did.
-enum Step {
+pub(crate) enum Step {
     /// The optimiser stepped.
     Done { loss: f32, candidates: Option<usize>, lr: f64 },
     /// Nothing changed: `what` went non-finite.
@@ -676,12 +794,77 @@ enum Line {
 }
 
 /// The first `n` names and how many more.
-fn list_head(names: &[String], n: usize) -> String {
+pub(crate) fn list_head(names: &[String], n: usize) -> String {
     let head = names[..names.len().min(n)].join(", ");
     match names.len().saturating_sub(n) {
         0 => head,
         more => format!("{head} and {more} more"),
     }
+}
+
+/// What runs the model for the stage loop: one device ([`Single`]) or a replica per device
+/// ([`crate::parallel::Parallel`]). The loop itself (records, progress, schedule of
+/// validation, evaluation and checkpoints) is the same for both.
+pub(crate) trait Executor {
+    /// One training step on the next batch (drawn by the executor's own loaders), with the
+    /// device → host reads it made; `inject_nan` is the fault injection of [`TrainOptions`].
+    fn step(&mut self, state: &LoopState, inject_nan: bool) -> Result<(Step, u64)>;
+    /// The validation of the model at `step`: mean loss and batches without candidates.
+    fn validate(&mut self, step: usize) -> Result<(Option<f32>, usize)>;
+    /// The test protocol, when the stage runs it as it trains.
+    fn evaluate(&mut self, state: &LoopState) -> Result<()>;
+    /// Writes a checkpoint (once, whatever the number of replicas).
+    fn checkpoint(&mut self, state: &LoopState, best: bool) -> Result<()>;
+}
+
+/// The plain loop's executor: one model on one device, the whole batch.
+struct Single<'a, M: Trainable> {
+    run: &'a StageRun<'a>,
+    model_cfg: &'a M::Cfg,
+    device: Device,
+    /// `None` only while a step holds it.
+    model: Option<M>,
+    optim: ModuleOptimizer,
+    batches: mpsc::Receiver<Result<Vec<Sample>>>,
+}
+
+impl<M: Trainable> Single<'_, M> {
+    fn model(&self) -> &M {
+        self.model.as_ref().expect("the model is back after each step")
+    }
+}
+
+impl<M: Trainable> Executor for Single<'_, M> {
+    fn step(&mut self, state: &LoopState, inject_nan: bool) -> Result<(Step, u64)> {
+        let mut samples = receive(&self.batches)?;
+        if inject_nan {
+            samples[0].img[0] = f32::NAN;
+        }
+        let model = self.model.take().expect("the model is back after each step");
+        let (result, reads) = readback::counted(|| {
+            self.run.train_step(model, &mut self.optim, state, samples, &self.device)
+        });
+        let (model, step) = result?;
+        self.model = Some(model);
+        Ok((step, reads.reads))
+    }
+
+    fn validate(&mut self, _step: usize) -> Result<(Option<f32>, usize)> {
+        Ok(self.run.validate(self.model(), &self.device, Shard::ALL)?.mean())
+    }
+
+    fn evaluate(&mut self, state: &LoopState) -> Result<()> {
+        self.run.evaluate_registration(self.model(), state, &self.device)
+    }
+
+    fn checkpoint(&mut self, state: &LoopState, best: bool) -> Result<()> {
+        self.run.checkpoint(self.model(), self.model_cfg, &self.optim, state, best)
+    }
+}
+
+/// The next batch of a loader thread.
+pub(crate) fn receive(rx: &mpsc::Receiver<Result<Vec<Sample>>>) -> Result<Vec<Sample>> {
+    rx.recv().map_err(|_| TrainError::Other("the data loader stopped".into()))?
 }
 
 /// Trains a stage, or resumes it from its last checkpoint: train → validate → evaluate →
@@ -690,17 +873,59 @@ fn run_stage<M: Trainable>(
     run_dir: &Path,
     config: &ExperimentConfig,
     model_cfg: &M::Cfg,
-    (device, backend): (&Device, Backend),
-    init: impl Fn(&M::Cfg) -> M,
+    target: &Target,
+    init: impl Fn(&M::Cfg, &Device) -> Result<M> + Sync,
     start_elapsed_s: f64,
     options: &TrainOptions,
 ) -> Result<StageOutcome> {
     let kind = M::KIND;
+    let backend = match target {
+        Target::Single(_, b) | Target::Parallel(_, b) => *b,
+    };
     let train_set = open_source(config, Split::Train)?;
-    let run = StageRun::open(config, kind, (device, backend), run_dir, train_set.len(), options)?;
-    let stage = run.stage;
-    let (mut model, mut optim, mut state, fresh) =
-        run.resume_or_start(model_cfg, &init, start_elapsed_s)?;
+    let run = StageRun::open(config, kind, backend, run_dir, train_set.len(), options)?;
+    let (state, from) = run.start_state(start_elapsed_s)?;
+    let remaining = run.total.saturating_sub(state.step);
+    let plan = ((state.epoch, state.batch_in_epoch), remaining);
+    std::thread::scope(|scope| -> Result<StageOutcome> {
+        let (run, train_set, init) = (&run, &train_set, &init);
+        match target {
+            Target::Single(device, _) => {
+                let (model, optim) = run.load_replica(model_cfg, init, from.as_deref(), device)?;
+                // the receiver lives in this closure, so an early return unblocks the loader
+                let (tx, batches) = mpsc::sync_channel(1);
+                let (seed, batch_size) = (config.data.seed, run.stage.batch_size);
+                let steps = run.steps_per_epoch;
+                scope.spawn(move || {
+                    prefetch(train_set, seed, batch_size, steps, plan, Shard::ALL, tx)
+                });
+                let device = device.clone();
+                let model = Some(model);
+                let exec = Single { run, model_cfg, device, model, optim, batches };
+                drive(run, exec, state, from.is_none(), options)
+            }
+            Target::Parallel(devices, _) => {
+                let from = from.as_deref();
+                let replica =
+                    move |device: &Device| run.load_replica(model_cfg, init, from, device);
+                let exec =
+                    Parallel::start(scope, run, train_set, devices, replica, model_cfg, plan)?;
+                drive(run, exec, state, from.is_none(), options)
+            }
+        }
+    })
+}
+
+/// The stage loop on an executor, from `state` (`fresh`: step 0, validated and checkpointed
+/// before the first step).
+fn drive(
+    run: &StageRun<'_>,
+    mut exec: impl Executor,
+    mut state: LoopState,
+    fresh: bool,
+    options: &TrainOptions,
+) -> Result<StageOutcome> {
+    let (kind, stage, config) = (run.kind, run.stage, run.config);
     let mut outcome = StageOutcome {
         train_losses: Vec::new(),
         val_losses: Vec::new(),
@@ -718,96 +943,80 @@ fn run_stage<M: Trainable>(
         |state: &mut LoopState| state.elapsed_s = base_elapsed + segment.elapsed().as_secs_f64();
 
     if fresh {
-        run.validation_point(&model, &mut state, &mut outcome, 0, &progress)?;
+        let val = exec.validate(state.step)?;
+        run.validation_point(val, &mut state, &mut outcome, 0, &progress)?;
         clock(&mut state);
-        run.evaluate_registration(&model, &state)?;
+        exec.evaluate(&state)?;
         clock(&mut state);
-        run.checkpoint(&model, model_cfg, &optim, &state, true)?;
+        exec.checkpoint(&state, true)?;
     }
 
-    let remaining = run.total.saturating_sub(state.step);
-    let from = (state.epoch, state.batch_in_epoch);
-    std::thread::scope(|scope| -> Result<()> {
-        // the receiver lives in this closure, so an early return unblocks the loader
-        let (tx, rx) = mpsc::sync_channel(1);
-        let train_set = &train_set;
-        let (data_seed, steps_per_epoch) = (config.data.seed, run.steps_per_epoch);
-        scope.spawn(move || {
-            prefetch(train_set, data_seed, stage.batch_size, steps_per_epoch, from, remaining, tx)
-        });
-        let mut tick = Instant::now();
-        while state.step < run.total {
-            if options.stop_after_step.is_some_and(|s| state.step >= s) {
-                break;
+    let mut tick = Instant::now();
+    while state.step < run.total {
+        if options.stop_after_step.is_some_and(|s| state.step >= s) {
+            break;
+        }
+        // 1. train
+        let (step, host_reads) = exec.step(&state, options.nan_at_steps.contains(&state.step))?;
+        let step_index = state.step;
+        let epoch = advance(&mut state, run.steps_per_epoch);
+        match step {
+            Step::Done { loss, candidates, lr } => {
+                state.nonfinite_in_a_row = 0;
+                let elapsed = tick.elapsed().as_secs_f64().max(1e-9);
+                let samples_per_s = stage.batch_size as f64 / elapsed;
+                outcome.train_losses.push((state.step, loss));
+                progress.step(state.step, epoch, loss, lr, samples_per_s);
+                let line = Line::Train { loss, lr, samples_per_s, candidates, host_reads };
+                run.record(&state, epoch, line)?;
             }
-            // 1. train
-            let mut samples =
-                rx.recv().map_err(|_| TrainError::Other("the data loader stopped".into()))??;
-            if options.nan_at_steps.contains(&state.step) {
-                samples[0].img[0] = f32::NAN;
-            }
-            let (result, reads) =
-                readback::counted(|| run.train_step(model, &mut optim, &state, samples));
-            let (next, step) = result?;
-            model = next;
-            let step_index = state.step;
-            let epoch = advance(&mut state, run.steps_per_epoch);
-            match step {
-                Step::Done { loss, candidates, lr } => {
-                    state.nonfinite_in_a_row = 0;
-                    let elapsed = tick.elapsed().as_secs_f64().max(1e-9);
-                    let samples_per_s = stage.batch_size as f64 / elapsed;
-                    outcome.train_losses.push((state.step, loss));
-                    progress.step(state.step, epoch, loss, lr, samples_per_s);
-                    let host_reads = reads.reads;
-                    let line = Line::Train { loss, lr, samples_per_s, candidates, host_reads };
-                    run.record(&state, epoch, line)?;
+            Step::Skipped { what } => {
+                state.nonfinite_in_a_row += 1;
+                let message =
+                    format!("{} step {step_index} skipped: non-finite {what}", kind.name());
+                if !run.quiet {
+                    progress.println(&message);
                 }
-                Step::Skipped { what } => {
-                    state.nonfinite_in_a_row += 1;
-                    let message =
-                        format!("{} step {step_index} skipped: non-finite {what}", kind.name());
-                    if !run.quiet {
-                        progress.println(&message);
-                    }
-                    run.record(&state, epoch, Line::NonFinite { what: what.clone() })?;
-                    outcome.skipped_steps.push((step_index, what.clone()));
-                    if state.nonfinite_in_a_row >= config.train.max_nonfinite_in_a_row {
-                        return Err(TrainError::NonFinite {
-                            stage: kind.name(),
-                            count: state.nonfinite_in_a_row,
-                            step: step_index,
-                            what,
-                            checkpoint: run.stage_dir.join(LAST),
-                        });
-                    }
+                run.record(&state, epoch, Line::NonFinite { what: what.clone() })?;
+                outcome.skipped_steps.push((step_index, what.clone()));
+                if state.nonfinite_in_a_row >= config.train.max_nonfinite_in_a_row {
+                    return Err(TrainError::NonFinite {
+                        stage: kind.name(),
+                        count: state.nonfinite_in_a_row,
+                        step: step_index,
+                        what,
+                        checkpoint: run.stage_dir.join(LAST),
+                    });
                 }
-            }
-            tick = Instant::now();
-
-            // 2. validate
-            let at_end = state.step == run.total;
-            let step = state.step;
-            let every = |k: Option<usize>| k.is_some_and(|k| step.is_multiple_of(k));
-            let validate_now = every(Some(stage.val_every_steps)) || at_end;
-            let better = validate_now
-                && run.validation_point(&model, &mut state, &mut outcome, epoch, &progress)?;
-            // 3. evaluate registration
-            if every(stage.eval_every_steps) || at_end {
-                clock(&mut state);
-                run.evaluate_registration(&model, &state)?;
-            }
-            // 4. checkpoint
-            if validate_now || every(stage.checkpoint_every_steps) {
-                if !validate_now {
-                    state.val_loss = None;
-                }
-                clock(&mut state);
-                run.checkpoint(&model, model_cfg, &optim, &state, better)?;
             }
         }
-        Ok(())
-    })?;
+        tick = Instant::now();
+
+        // 2. validate
+        let at_end = state.step == run.total;
+        let step = state.step;
+        let every = |k: Option<usize>| k.is_some_and(|k| step.is_multiple_of(k));
+        let validate_now = every(Some(stage.val_every_steps)) || at_end;
+        let better = if validate_now {
+            let val = exec.validate(step)?;
+            run.validation_point(val, &mut state, &mut outcome, epoch, &progress)?
+        } else {
+            false
+        };
+        // 3. evaluate registration
+        if every(stage.eval_every_steps) || at_end {
+            clock(&mut state);
+            exec.evaluate(&state)?;
+        }
+        // 4. checkpoint
+        if validate_now || every(stage.checkpoint_every_steps) {
+            if !validate_now {
+                state.val_loss = None;
+            }
+            clock(&mut state);
+            exec.checkpoint(&state, better)?;
+        }
+    }
     progress.finish();
     outcome.best = state.best_val;
     outcome.steps_done = state.step;
