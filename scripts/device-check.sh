@@ -53,10 +53,12 @@ jlines() {
     printf ']'
 }
 
-# Runs a step under the remaining budget (at most $2 seconds). Sets step_status (ok, failed,
-# timeout, skipped) and step_seconds; the output is in $work/$1.log.
+# Runs a step under the remaining budget (at most $2 seconds of the default 600 s budget,
+# scaled with the budget: a machine given longer, such as lavapipe on 2 cores, gives every step
+# proportionally longer). Sets step_status (ok, failed, timeout, skipped) and step_seconds; the
+# output is in $work/$1.log.
 run_step() {
-    local name=$1 cap=$2
+    local name=$1 cap=$(( $2 * budget / 600 ))
     shift 2
     local limit
     limit=$(left)

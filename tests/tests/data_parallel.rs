@@ -39,9 +39,14 @@ const WEIGHT_ABS_TOLERANCE: f32 = 2e-3;
 const QUIET: TrainOptions =
     TrainOptions { stop_after_step: None, quiet: true, nan_at_steps: Vec::new() };
 
+/// `configs/test-tiny.toml` without dropout: each device has its own generator, so a replica on
+/// another device would draw other masks than the one-device reference.
 fn tiny_config() -> (ExperimentConfig, PathBuf) {
     let file = cfi2p_testkit::workspace_root().join("configs/test-tiny.toml");
-    (ExperimentConfig::from_file(&file).unwrap(), file)
+    let mut config = ExperimentConfig::from_file(&file).unwrap();
+    let model = config.model_config().unwrap().without_dropout();
+    config.model.overrides = toml::Table::try_from(&model).unwrap();
+    (config, file)
 }
 
 fn tiny_run(tag: &str, devices: &[String]) -> PathBuf {

@@ -35,6 +35,10 @@ fn run(backend: Backend) -> (PathBuf, StageOutcome, StageOutcome) {
     let _ = std::fs::remove_dir_all(&out);
     config.output.dir = out;
     config.train.coarse.epochs = 2; // 4 steps of batch 2
+    // each backend has its own generator, so dropout would draw other masks on each: the
+    // comparison trains without it (every other random draw is seeded per step on the host)
+    let model = config.model_config().unwrap().without_dropout();
+    config.model.overrides = toml::Table::try_from(&model).unwrap();
     let run = create_run(&config, &file).unwrap();
     let coarse = train_coarse(&run, backend, &QUIET).unwrap();
     let fine = train_fine(&run, backend, &QUIET).unwrap();

@@ -183,12 +183,18 @@ fn probe(device: &Device) -> Result<(), String> {
         Ok(Ok(values)) if values == [1.0, 2.0] => Ok(()),
         Ok(Ok(values)) => Err(format!("a read-back gave {values:?} instead of [1, 2]")),
         Ok(Err(e)) => Err(format!("{e:?}")),
-        Err(panic) => Err(panic
-            .downcast_ref::<String>()
-            .cloned()
-            .or_else(|| panic.downcast_ref::<&str>().map(|s| (*s).to_string()))
-            .unwrap_or_else(|| "the runtime panicked".into())),
+        Err(panic) => Err(panic_message(panic.as_ref(), "the runtime panicked")),
     }
+}
+
+/// The text of a caught panic (`otherwise` when it carries none): the GPU runtimes report a
+/// missing device or a failed collective by panicking.
+pub fn panic_message(panic: &(dyn std::any::Any + Send), otherwise: &str) -> String {
+    panic
+        .downcast_ref::<String>()
+        .cloned()
+        .or_else(|| panic.downcast_ref::<&str>().map(|s| (*s).to_string()))
+        .unwrap_or_else(|| otherwise.into())
 }
 
 impl fmt::Display for Backend {

@@ -676,6 +676,20 @@ mod tests {
     }
 
     #[test]
+    fn a_whole_model_config_is_a_valid_override() {
+        // what the GPU tests do to train without dropout: the resolved sizes, changed, written
+        // back as the overrides, resolve to themselves (and survive the run folder's round trip)
+        let json = |m: &FineI2PConfig| serde_json::to_value(m).unwrap();
+        let mut c = ExperimentConfig::from_toml(MINIMAL).unwrap();
+        let model = c.model_config().unwrap().without_dropout();
+        assert_ne!(json(&model), json(&c.model_config().unwrap()));
+        c.model.overrides = toml::Table::try_from(&model).unwrap();
+        assert_eq!(json(&c.model_config().unwrap()), json(&model));
+        let back = ExperimentConfig::from_toml(&c.to_toml()).unwrap();
+        assert_eq!(json(&back.model_config().unwrap()), json(&model));
+    }
+
+    #[test]
     fn device_lists_are_checked_when_the_config_is_read() {
         const STAGE: &str = "epochs = 1\nval_batch_size = 1\nval_every_steps = 1\n";
         let with = |devices: &str| {

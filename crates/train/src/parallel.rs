@@ -43,6 +43,7 @@ use burn::optim::{GradientsParams, ModuleOptimizer};
 use burn::prelude::*;
 use burn::tensor::distributed::{ReduceOperation, all_reduce};
 use cfi2p_kernels::readback;
+use cfi2p_model::backend::panic_message;
 
 use crate::checkpoint::LoopState;
 use crate::error::{Result, TrainError};
@@ -336,11 +337,7 @@ impl<'a> Parallel<'a> {
                         Ok(())
                     }));
                     if let Err(panic) = outcome {
-                        let what = panic
-                            .downcast_ref::<String>()
-                            .cloned()
-                            .or_else(|| panic.downcast_ref::<&str>().map(|s| (*s).to_string()))
-                            .unwrap_or_else(|| "a panic".into());
+                        let what = panic_message(panic.as_ref(), "a panic");
                         let error =
                             TrainError::Other(format!("replica {rank} ({device:?}): {what}"));
                         let _ = reply_tx.send((rank, Err(error)));
@@ -362,15 +359,15 @@ impl<'a> Parallel<'a> {
         Ok(())
     }
 
-    /// One reply of every replica, in rank order (the first error, if any).
+    /// One reply of every replica, in rank order, or the first error as soon as it comes (a
+    /// rank that failed never joins the next collective, so waiting for the others is moot).
     fn collect(&self) -> Result<Vec<Reply>> {
-        let mut replies: Vec<Option<Result<Reply>>> =
-            (0..self.commands.len()).map(|_| None).collect();
+        let mut replies: Vec<Option<Reply>> = (0..self.commands.len()).map(|_| None).collect();
         for _ in 0..self.commands.len() {
             let (rank, reply) = self.replies.recv().map_err(|_| stopped())?;
-            replies[rank] = Some(reply);
+            replies[rank] = Some(reply?);
         }
-        replies.into_iter().map(|r| r.expect("one reply per rank")).collect()
+        Ok(replies.into_iter().map(|r| r.expect("one reply per rank")).collect())
     }
 
     /// Sends `command` to all and collects the replies.
