@@ -102,7 +102,7 @@ fn weights(model: &CoarseI2P) -> Vec<Vec<f32>> {
     impl ModuleVisitor for Read {
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
             if param.is_require_grad() {
-                self.0.push(param.val().into_data().convert::<f32>().to_vec().unwrap());
+                self.0.push(param.val().into_data().convert::<f32>().try_to_vec().unwrap());
             }
         }
     }
@@ -137,7 +137,7 @@ fn two_replicas_step_like_one_device_on_the_mean_of_the_halves() {
     let batcher = batcher(&config).unwrap();
     let op = reduce_operation(config.supervision.loss.coarse_reduction);
     let lr = config.schedule.coarse.lr;
-    let batches: Vec<Vec<usize>> = vec![vec![0, 1], vec![2, 3]];
+    let batches: &[Vec<usize>] = &[vec![0, 1], vec![2, 3]];
 
     // the replicas, one thread each (NCCL's ranks join concurrently)
     let replicas: Vec<Vec<Vec<f32>>> = std::thread::scope(|scope| {
@@ -149,7 +149,7 @@ fn two_replicas_step_like_one_device_on_the_mean_of_the_halves() {
                 scope.spawn(move || {
                     let mut model = start.clone().fork(device);
                     let mut optim = optimizer(&config.optimizer);
-                    for batch in &batches {
+                    for batch in batches {
                         let shard = Shard { rank, world: 2 }.of_batch(batch);
                         let samples = set.get_many(shard, 0).unwrap();
                         let input = batcher.try_batch(samples, device).unwrap();
@@ -171,7 +171,7 @@ fn two_replicas_step_like_one_device_on_the_mean_of_the_halves() {
     let device = &devices[0];
     let mut model = start.clone().fork(device);
     let mut optim = optimizer(&config.optimizer);
-    for batch in &batches {
+    for batch in batches {
         let halves: Vec<Tensor<1>> = (0..2)
             .map(|rank| {
                 let samples = set.get_many(Shard { rank, world: 2 }.of_batch(batch), 0).unwrap();

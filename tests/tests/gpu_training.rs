@@ -19,10 +19,15 @@ use cfi2p_train::ExperimentConfig;
 use cfi2p_train::report::read_jsonl;
 use cfi2p_train::trainer::{StageOutcome, TrainOptions, create_run, train_coarse, train_fine};
 
-/// f32 losses of two backends with different reduction orders, after a few Adam steps: Adam
-/// divides by √v, so a gradient entry near zero moves its weight by ~lr whatever its rounding,
-/// and the losses drift apart by more than one forward's 1e-6.
-const LOSS_REL_TOLERANCE: f32 = 1e-3;
+/// The first coarse step's loss: one forward of equal weights on the same batch, f32 with
+/// other reduction orders (lavapipe, 2026-12-21: 3.0e-6).
+const FIRST_STEP_REL_TOLERANCE: f32 = 1e-4;
+/// Every later step, after Adam updates: Adam's first update is lr · m̂ / (√v̂ + ε) = ±lr for
+/// every entry whatever its gradient's size, so an entry whose gradient is zero up to rounding
+/// moves by ±lr in a direction each backend's rounding picks, and the losses drift apart far
+/// beyond the forward's error (lavapipe, 2026-12-21: ≤ 3.5e-3 over 4 coarse and 2 fine steps;
+/// the host-init bug this test found gave 55 % at step 0).
+const AFTER_ADAM_REL_TOLERANCE: f32 = 1e-2;
 
 const QUIET: TrainOptions =
     TrainOptions { stop_after_step: None, quiet: true, nan_at_steps: Vec::new() };
@@ -45,13 +50,13 @@ fn run(backend: Backend) -> (PathBuf, StageOutcome, StageOutcome) {
     (run, coarse, fine)
 }
 
-/// `(stage, step, host reads)` of every train line.
-fn host_reads(run: &Path) -> Vec<(String, usize, Option<u64>)> {
+/// `(stage, step, host reads, fine candidates)` of every train line.
+fn host_reads(run: &Path) -> Vec<(String, usize, Option<u64>, Option<usize>)> {
     let lines = read_jsonl(&run.join("metrics.jsonl")).unwrap();
     lines
         .into_iter()
         .filter(|l| l.kind == "train")
-        .map(|l| (l.stage, l.step, l.host_reads))
+        .map(|l| (l.stage, l.step, l.host_reads, l.candidates))
         .collect()
 }
 
@@ -62,7 +67,9 @@ fn assert_close(stage: &str, flex: &[(usize, f32)], gpu: &[(usize, f32)]) {
         assert_eq!(step, step_g);
         let rel = (a - b).abs() / a.abs().max(1e-6);
         eprintln!("{stage} step {step}: flex {a:.6} gpu {b:.6} (relative {rel:.2e})");
-        assert!(rel <= LOSS_REL_TOLERANCE, "{stage} step {step}: {a} vs {b}");
+        let first = stage == "coarse" && *step == 1;
+        let tolerance = if first { FIRST_STEP_REL_TOLERANCE } else { AFTER_ADAM_REL_TOLERANCE };
+        assert!(rel <= tolerance, "{stage} step {step}: {a} vs {b} (tolerance {tolerance:.0e})");
     }
 }
 
@@ -81,9 +88,10 @@ fn tiny_coarse_and_fine_steps_on_the_gpu_match_flex() {
     assert_close("fine", &fine_flex.train_losses, &fine_gpu.train_losses);
     let (reads_flex, reads_gpu) = (host_reads(&run_flex), host_reads(&run_gpu));
     eprintln!("host reads per step: flex {reads_flex:?}, {gpu} {reads_gpu:?}");
-    assert!(reads_flex.iter().all(|(_, _, r)| r.is_some_and(|r| r > 0)));
-    // the GPU runs the reference compositions where flex has host kernels: neither may read more
-    assert_eq!(reads_flex, reads_gpu, "device → host reads per step differ");
+    assert!(reads_flex.iter().all(|(_, _, r, _)| r.is_some_and(|r| r > 0)));
+    // the GPU runs the reference compositions where flex has host kernels: neither may read
+    // more; and the fine steps sample the same candidates
+    assert_eq!(reads_flex, reads_gpu, "device → host reads or fine candidates per step differ");
     for run in [run_flex, run_gpu] {
         std::fs::remove_dir_all(run.parent().unwrap()).ok();
     }
