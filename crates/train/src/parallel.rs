@@ -8,9 +8,10 @@
 //!   that order from `(data.seed, epoch)` alone, so no sample is read twice or sent between
 //!   threads.
 //! - **Gradients.** They are averaged with Burn's `all_reduce` (`ReduceOperation::Mean`; `Sum`
-//!   for a loss that sums over the batch, `[supervision.loss]`) before the optimiser step, in module order on every rank, so every replica applies the
-//!   same step. The reduced gradients are identical on every rank, so the non-finite check
-//!   after the reduction agrees everywhere. A parameter that one replica's shard gives no
+//!   for a loss that sums over the batch, `[supervision.loss]`) before the optimiser step, in
+//!   module order on every rank, so every replica applies the same step. The reduced gradients
+//!   are identical on every rank, so the non-finite check after the reduction agrees
+//!   everywhere. A parameter that one replica's shard gives no
 //!   gradient is reduced with zeros there: the step is that of the mean of the shards' losses.
 //!   Ranks agree on which parameters to reduce (their ids) through the host before reducing.
 //! - **Lockstep.** The loop thread drives the replicas step by step. Only scalars (losses,
