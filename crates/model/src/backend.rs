@@ -133,8 +133,9 @@ impl Backend {
         self.device_at(0)
     }
 
-    /// The device with this hardware index (`cuda:1`, `wgpu:1`); the CPU backends have only
-    /// index 0. Probed like [`Backend::device`].
+    /// The device with this hardware index: `cuda:N` is CUDA device N; `wgpu:0` the adapter
+    /// wgpu prefers and `wgpu:N` (N ≥ 1) discrete GPU N in wgpu's list (0-based); the CPU
+    /// backends have only index 0. Probed like [`Backend::device`].
     pub fn device_at(self, index: usize) -> Result<Device, BackendError> {
         let device = self.create(index)?;
         if matches!(self, Backend::Wgpu | Backend::Cuda) {
