@@ -69,6 +69,16 @@ fn cuda_devices() -> Vec<DeviceSpec> {
         .collect()
 }
 
+/// The first two cuda devices, or `None` with the skip line when there are fewer.
+fn two_cuda_devices() -> Option<Vec<DeviceSpec>> {
+    let specs = cuda_devices();
+    if specs.len() < 2 {
+        eprintln!("skipping: {} cuda device(s), the test needs 2", specs.len());
+        return None;
+    }
+    Some(specs[..2].to_vec())
+}
+
 fn assert_losses_close(what: &str, a: &StageOutcome, b: &StageOutcome) {
     assert_eq!(a.train_losses.len(), b.train_losses.len(), "{what}: steps");
     for ((step, x), (_, y)) in a.train_losses.iter().zip(&b.train_losses) {
@@ -120,14 +130,10 @@ fn max_abs_difference(a: &[Vec<f32>], b: &[Vec<f32>]) -> f32 {
 
 #[test]
 fn two_replicas_step_like_one_device_on_the_mean_of_the_halves() {
-    let specs = cuda_devices();
-    if specs.len() < 2 {
-        eprintln!("skipping: {} cuda device(s), the test needs 2", specs.len());
-        return;
-    }
+    let Some(specs) = two_cuda_devices() else { return };
     let (config, _) = tiny_config();
     let set = open_source(&config, Split::Train).unwrap();
-    let devices: Vec<Device> = specs[..2].iter().map(|d| d.device().unwrap().autodiff()).collect();
+    let devices: Vec<Device> = specs.iter().map(|d| d.device().unwrap().autodiff()).collect();
     let inner: Vec<Device> = devices.iter().map(|d| d.clone().inner()).collect();
     let host = Backend::Flex.device().unwrap().autodiff();
     host.seed(config.train.seed);
@@ -192,12 +198,8 @@ fn two_replicas_step_like_one_device_on_the_mean_of_the_halves() {
 
 #[test]
 fn two_gpus_train_checkpoint_once_and_resume_through_the_trainer() {
-    let specs = cuda_devices();
-    if specs.len() < 2 {
-        eprintln!("skipping: {} cuda device(s), the test needs 2", specs.len());
-        return;
-    }
-    let names: Vec<String> = specs[..2].iter().map(|d| d.to_string()).collect();
+    let Some(specs) = two_cuda_devices() else { return };
+    let names: Vec<String> = specs.iter().map(|d| d.to_string()).collect();
     let whole = tiny_run("whole", &names);
     let killed = tiny_run("killed", &names);
     let a = train_coarse(&whole, Backend::Cuda, &QUIET).unwrap();

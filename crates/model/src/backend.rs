@@ -86,10 +86,8 @@ impl FromStr for DeviceSpec {
             }
             None => (s.trim(), 0),
         };
-        let backend = name.parse()?;
-        if index > 0 && matches!(backend, Backend::Flex | Backend::Ndarray) {
-            return Err(BackendError::NoSuchIndex { backend, index });
-        }
+        let backend: Backend = name.parse()?;
+        backend.check_index(index)?;
         Ok(DeviceSpec { backend, index })
     }
 }
@@ -144,10 +142,18 @@ impl Backend {
         Ok(device)
     }
 
-    fn create(self, index: usize) -> Result<Device, BackendError> {
-        if index > 0 && matches!(self, Backend::Flex | Backend::Ndarray) {
-            return Err(BackendError::NoSuchIndex { backend: self, index });
+    /// The CPU backends have one device, index 0.
+    fn check_index(self, index: usize) -> Result<(), BackendError> {
+        match self {
+            Backend::Flex | Backend::Ndarray if index > 0 => {
+                Err(BackendError::NoSuchIndex { backend: self, index })
+            }
+            _ => Ok(()),
         }
+    }
+
+    fn create(self, index: usize) -> Result<Device, BackendError> {
+        self.check_index(index)?;
         match self {
             #[cfg(feature = "flex")]
             Backend::Flex => Ok(Device::flex()),

@@ -253,8 +253,8 @@ enum Command {
 enum Reply {
     /// Created or loaded; a command done.
     Done,
-    /// The shard's loss.
-    Loss { value: f32, candidates: Option<usize>, names: Vec<String>, inputs: Option<String> },
+    /// The shard's loss, its samples, and the skip message when the loss is not finite.
+    Loss { value: f32, candidates: Option<usize>, names: Vec<String>, skipped: Option<String> },
     /// The parameters the shard gave a gradient.
     Grads(Vec<ParamId>),
     /// The step ended: stepped, or rolled back (`bad`: the non-finite reduced gradients), with
@@ -327,8 +327,6 @@ impl<'a> Parallel<'a> {
                             model: Some(model),
                             optim,
                             pending: None,
-                            grads: None,
-                            state: None,
                             synced_step: None,
                         };
                         while let Ok(command) = rx.recv() {
@@ -403,7 +401,7 @@ impl Executor for Parallel<'_> {
         let mut values = Vec::with_capacity(losses.len());
         let (mut names, mut candidates, mut bad_loss) = (Vec::new(), None::<usize>, None);
         for reply in &losses {
-            let Reply::Loss { value, candidates: c, names: n, inputs } = reply else {
+            let Reply::Loss { value, candidates: c, names: n, skipped } = reply else {
                 return Err(unexpected());
             };
             values.push(*value);
@@ -411,15 +409,7 @@ impl Executor for Parallel<'_> {
             if let Some(c) = c {
                 candidates = Some(candidates.unwrap_or(0) + c);
             }
-            if !value.is_finite() && bad_loss.is_none() {
-                let inputs = inputs.as_ref().map(|i| format!("; non-finite input: {i}"));
-                let what = format!(
-                    "loss {value} in samples {}{}",
-                    n.join(", "),
-                    inputs.unwrap_or_default()
-                );
-                bad_loss = Some(what);
-            }
+            bad_loss = bad_loss.or_else(|| skipped.clone());
         }
         if let Some(what) = bad_loss {
             let (reads, _) = reads_of(&self.all(|| Command::Proceed(false))?)?;
@@ -466,6 +456,18 @@ impl Executor for Parallel<'_> {
     }
 }
 
+/// A step between the loop's commands.
+struct Pending<M> {
+    /// The model before the step (to roll back to).
+    before: M,
+    step: StepLoss,
+    state: LoopState,
+    /// The host reads when the step began.
+    reads: readback::Readbacks,
+    /// After `Proceed(true)`: the shard's gradients.
+    grads: Option<GradientsParams>,
+}
+
 /// A replica's own state, on its thread.
 struct Replica<'a, M: Trainable> {
     run: &'a StageRun<'a>,
@@ -477,11 +479,8 @@ struct Replica<'a, M: Trainable> {
     /// `None` only while a step holds it.
     model: Option<M>,
     optim: ModuleOptimizer,
-    /// The step under way: the model before it, its loss, the reads when it began.
-    pending: Option<(M, StepLoss, readback::Readbacks)>,
-    grads: Option<GradientsParams>,
-    /// The loop state of the step under way.
-    state: Option<LoopState>,
+    /// The step under way, between its commands.
+    pending: Option<Pending<M>>,
     /// The step whose BatchNorm statistics were last averaged.
     synced_step: Option<usize>,
 }
@@ -507,36 +506,36 @@ impl<M: Trainable> Replica<'_, M> {
                 let before = self.model().valid();
                 let at = (&self.device, self.shard.rank);
                 let step = self.run.forward_loss(self.model(), samples, &state, at)?;
+                let skipped = (!step.value.is_finite())
+                    .then(|| step.skip_message(format!("loss {}", step.value)));
                 let reply = Reply::Loss {
                     value: step.value,
                     candidates: step.candidates,
                     names: step.names.clone(),
-                    inputs: step.inputs.clone(),
+                    skipped,
                 };
-                self.pending = Some((before, step, reads));
-                self.state = Some(state);
+                self.pending = Some(Pending { before, step, state, reads, grads: None });
                 Ok(reply)
             }
             Command::Proceed(false) => {
-                let (before, _, reads) = self.pending.take().ok_or_else(unexpected)?;
-                self.model = Some(before.train());
-                Ok(Reply::Stepped {
-                    bad: Vec::new(),
-                    reads: (readback::on_this_thread() - reads).reads,
-                })
+                let pending = self.pending.take().ok_or_else(unexpected)?;
+                self.model = Some(pending.before.train());
+                let reads = (readback::on_this_thread() - pending.reads).reads;
+                Ok(Reply::Stepped { bad: Vec::new(), reads })
             }
             Command::Proceed(true) => {
-                let (_, step, _) = self.pending.as_mut().ok_or_else(unexpected)?;
-                let loss = step.loss.clone();
-                let grads = GradientsParams::from_grads(loss.backward(), self.model());
-                let ids = gradient_ids(self.model(), &grads);
-                self.grads = Some(grads);
+                let model = self.model.as_ref().expect("the model is back after each step");
+                let pending = self.pending.as_mut().ok_or_else(unexpected)?;
+                let grads =
+                    GradientsParams::from_grads(pending.step.loss.clone().backward(), model);
+                let ids = gradient_ids(model, &grads);
+                pending.grads = Some(grads);
                 Ok(Reply::Grads(ids))
             }
             Command::Reduce(ids) => {
-                let (before, _, reads) = self.pending.take().ok_or_else(unexpected)?;
-                let grads = self.grads.take().ok_or_else(unexpected)?;
-                let state = self.state.take().ok_or_else(unexpected)?;
+                let Pending { before, state, reads, grads, .. } =
+                    self.pending.take().ok_or_else(unexpected)?;
+                let grads = grads.ok_or_else(unexpected)?;
                 let grads = match self.devices {
                     Some(devices) => {
                         let op = reduce_operation(M::reduction(self.run.config));
@@ -611,6 +610,17 @@ mod tests {
         (config, file)
     }
 
+    /// The coarse stage of a run of `config` on flex.
+    fn coarse_stage<'a>(
+        config: &'a ExperimentConfig,
+        run_dir: &'a std::path::Path,
+    ) -> StageRun<'a> {
+        let train_len = open_source(config, Split::Train).unwrap().len();
+        let options = TrainOptions { quiet: true, ..Default::default() };
+        StageRun::open(config, StageKind::Coarse, Backend::Flex, run_dir, train_len, &options)
+            .unwrap()
+    }
+
     #[test]
     fn shards_are_disjoint_blocks_that_cover_the_batch() {
         let batch: Vec<usize> = (100..112).collect();
@@ -669,17 +679,7 @@ mod tests {
         let (mut config, file) = tiny();
         config.data.synthetic.val_scenes = 7; // 4 batches of 2, the last of 1
         let run_dir = create_run(&config, &file).unwrap();
-        let train_len = open_source(&config, Split::Train).unwrap().len();
-        let options = TrainOptions { quiet: true, ..Default::default() };
-        let run = StageRun::open(
-            &config,
-            StageKind::Coarse,
-            Backend::Flex,
-            &run_dir,
-            train_len,
-            &options,
-        )
-        .unwrap();
+        let run = coarse_stage(&config, &run_dir);
         let device = Backend::Flex.device().unwrap().autodiff();
         device.seed(3);
         let model_cfg = config.model_config().unwrap().coarse;
@@ -733,17 +733,7 @@ mod tests {
     fn only_rank_zero_writes_the_checkpoint() {
         let (config, file) = tiny();
         let run_dir = create_run(&config, &file).unwrap();
-        let train_len = open_source(&config, Split::Train).unwrap().len();
-        let options = TrainOptions { quiet: true, ..Default::default() };
-        let run = StageRun::open(
-            &config,
-            StageKind::Coarse,
-            Backend::Flex,
-            &run_dir,
-            train_len,
-            &options,
-        )
-        .unwrap();
+        let run = coarse_stage(&config, &run_dir);
         let device = Backend::Flex.device().unwrap().autodiff();
         let model_cfg = config.model_config().unwrap().coarse;
         let init = |c: &CoarseI2PConfig, d: &Device| Ok(c.init(d));
@@ -771,8 +761,6 @@ mod tests {
                 model: Some(model),
                 optim,
                 pending: None,
-                grads: None,
-                state: None,
                 synced_step: None,
             };
             let reply =

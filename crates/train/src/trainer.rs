@@ -765,16 +765,19 @@ pub(crate) struct StepLoss {
     /// The batch's samples, named.
     pub(crate) names: Vec<String>,
     /// Its first non-finite input, if any.
-    pub(crate) inputs: Option<String>,
+    inputs: Option<String>,
 }
 
 impl StepLoss {
+    /// What a skipped step reports: `what` went non-finite, in these samples.
+    pub(crate) fn skip_message(&self, what: String) -> String {
+        let inputs = self.inputs.as_ref().map(|i| format!("; non-finite input: {i}"));
+        format!("{what} in samples {}{}", self.names.join(", "), inputs.unwrap_or_default())
+    }
+
     /// The skipped step: `what` went non-finite, in these samples.
     pub(crate) fn skipped(&self, what: String) -> Step {
-        let inputs = self.inputs.as_ref().map(|i| format!("; non-finite input: {i}"));
-        let what =
-            format!("{what} in samples {}{}", self.names.join(", "), inputs.unwrap_or_default());
-        Step::Skipped { what }
+        Step::Skipped { what: self.skip_message(what) }
     }
 }
 
