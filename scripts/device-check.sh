@@ -101,7 +101,9 @@ steps_json=()
 backends_json=()
 dp_json=()
 
-# CFI2P_DEVICE_CHECK_BACKENDS narrows the list (e.g. "wgpu" where cuda is known not to build)
+# CFI2P_DEVICE_CHECK_BACKENDS narrows the list (e.g. "wgpu" where cuda is known not to build).
+# CFI2P_DEVICE_CHECK_TARGET (default target-device) prefixes the build folders, <prefix>-wgpu
+# and <prefix>-cuda: pointing it at an earlier build's prefix reuses its compiled Burn crates.
 for backend in ${CFI2P_DEVICE_CHECK_BACKENDS:-wgpu cuda}; do
     case $backend in wgpu | cuda) ;; *) echo "unknown backend $backend (wgpu, cuda)" >&2; exit 2 ;; esac
     # one target folder per backend: the feature sets differ, and they would rebuild each other

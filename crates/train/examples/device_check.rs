@@ -22,7 +22,8 @@ use cfi2p_train::trainer::{TrainOptions, create_run, train_coarse};
 use serde_json::{Value, json};
 
 /// Steps at the start left out of the throughput median: allocator, shader compilation and
-/// autotuning happen there.
+/// autotuning happen there. A short run (`--quick`: 4 steps) leaves out its first half instead,
+/// so that it still reports a median.
 const WARM_UP_STEPS: usize = 5;
 
 struct Args {
@@ -75,6 +76,22 @@ fn memory(device: &burn::prelude::Device) -> Value {
     }
 }
 
+/// The adapter or card as the runtime names it (`llvmpipe (LLVM 15.0.6, 256 bits)`,
+/// `NVIDIA H100 PCIe`) and what its kernels are compiled for: the device's `Debug` form says
+/// only `DefaultDevice`.
+#[cfg(any(feature = "wgpu", feature = "cuda"))]
+fn adapter(device: &burn::prelude::Device) -> Value {
+    match device.identity() {
+        Some(id) => json!({ "name": id.name, "compiled_for": id.fingerprint }),
+        None => Value::Null,
+    }
+}
+
+#[cfg(not(any(feature = "wgpu", feature = "cuda")))]
+fn adapter(_device: &burn::prelude::Device) -> Value {
+    Value::Null
+}
+
 fn check(args: &Args) -> Result<Value> {
     let device = match args.backend.device() {
         Ok(d) => d,
@@ -98,7 +115,8 @@ fn check(args: &Args) -> Result<Value> {
     let memory_after = memory(&device);
     let lines = read_jsonl(&run.join("metrics.jsonl"))?;
     let train: Vec<_> = lines.iter().filter(|l| l.kind == "train").collect();
-    let speeds = train.iter().skip(WARM_UP_STEPS).filter_map(|l| l.samples_per_s).collect();
+    let warm_up = WARM_UP_STEPS.min(train.len() / 2);
+    let speeds = train.iter().skip(warm_up).filter_map(|l| l.samples_per_s).collect();
     let mut reads: Vec<u64> = train.iter().filter_map(|l| l.host_reads).collect();
     reads.dedup();
     let losses: Vec<f32> = outcome.train_losses.iter().map(|(_, l)| *l).collect();
@@ -107,13 +125,14 @@ fn check(args: &Args) -> Result<Value> {
         "backend": args.backend.name(),
         "available": true,
         "device": format!("{device:?}"),
+        "adapter": adapter(&device),
         "config": args.config.display().to_string(),
         "steps": outcome.train_losses.len(),
         "batch_size": config.train.coarse.batch_size,
         "skipped_steps": outcome.skipped_steps.len(),
         "wall_s": wall_s,
         "samples_per_s_median": median(speeds),
-        "warm_up_steps_excluded": WARM_UP_STEPS,
+        "warm_up_steps_excluded": warm_up,
         "loss_first_10_mean": mean(&losses[..ten]),
         "loss_last_10_mean": mean(&losses[losses.len() - ten..]),
         "losses": losses,
