@@ -52,7 +52,10 @@ if [[ ! -x $root/usr/lib/llvm-23/bin/llvm-config || ! -f $root/usr/lib/llvm-23/l
 fi
 mkdir -p "$root/root/.local/share/tracel"
 ln -sfn /usr/lib/llvm-23 "$root/root/.local/share/tracel/tracel-llvm-23.1.0-4"
-touch "$root/usr/lib/llvm-23/.tracel-llvm-installed"
+# only when missing: the bundler's build script reruns whenever the sentinel's mtime changes,
+# and with it cubecl-llvm and everything above it (over an hour here)
+sentinel=$root/usr/lib/llvm-23/.tracel-llvm-installed
+[[ -f $sentinel ]] || touch "$sentinel"
 ln -sfn libz3.so "$root/usr/lib/x86_64-linux-gnu/liblibz3.so"
 
 args=("$@")

@@ -178,20 +178,47 @@ impl Backend {
 /// One upload and read-back on `device`; the runtime's panic (no adapter, no `libcuda`) as text.
 fn probe(device: &Device) -> Result<(), String> {
     let device = device.clone();
-    // the runtimes report a missing device by panicking; keep that message off stderr, since
-    // the caller reports it as an error
-    let hook = std::panic::take_hook();
-    std::panic::set_hook(Box::new(|_| {}));
-    let result = std::panic::catch_unwind(move || {
+    let result = catching_panics(move || {
         burn::tensor::Tensor::<1>::from_floats([1.0, 2.0], &device).into_data().try_to_vec::<f32>()
-    });
-    std::panic::set_hook(hook);
+    })?;
     match result {
-        Ok(Ok(values)) if values == [1.0, 2.0] => Ok(()),
-        Ok(Ok(values)) => Err(format!("a read-back gave {values:?} instead of [1, 2]")),
-        Ok(Err(e)) => Err(format!("{e:?}")),
-        Err(panic) => Err(panic_message(panic.as_ref(), "the runtime panicked")),
+        Ok(values) if values == [1.0, 2.0] => Ok(()),
+        Ok(values) => Err(format!("a read-back gave {values:?} instead of [1, 2]")),
+        Err(e) => Err(format!("{e:?}")),
     }
+}
+
+/// Runs `f`, turning a panic into the text of every panic seen meanwhile, first first.
+///
+/// The runtimes report a missing device by panicking, often on their own device thread: that
+/// thread's message is the cause (CUDA's: the driver library that would not load), and the
+/// caller's own panic is only the closed channel after it (`RecvError`). So the hook collects
+/// the messages of all threads while `f` runs, and keeps them off stderr, since the caller
+/// reports them as an error.
+fn catching_panics<T>(f: impl FnOnce() -> T + std::panic::UnwindSafe) -> Result<T, String> {
+    // the hook is process-wide: one probe at a time, so that two cannot restore each other's
+    static HOOK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _serial = HOOK.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+    let messages = std::sync::Arc::new(std::sync::Mutex::new(Vec::<String>::new()));
+    let sink = std::sync::Arc::clone(&messages);
+    let hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let text = info.payload_as_str().unwrap_or("the runtime panicked").to_string();
+        let mut seen = sink.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        if !seen.contains(&text) {
+            seen.push(text);
+        }
+    }));
+    let result = std::panic::catch_unwind(f);
+    std::panic::set_hook(hook);
+    result.map_err(|panic| {
+        let mut seen = messages.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone();
+        let last = panic_message(panic.as_ref(), "the runtime panicked");
+        if !seen.contains(&last) {
+            seen.push(last);
+        }
+        seen.join("; then: ")
+    })
 }
 
 /// The text of a caught panic (`otherwise` when it carries none): the GPU runtimes report a
@@ -250,6 +277,22 @@ mod tests {
         assert_eq!(spec("tpu:0"), Err(BackendError::Unknown("tpu".into())));
         assert!(Backend::Cuda.has_collectives());
         assert!(!Backend::Flex.has_collectives() && !Backend::Wgpu.has_collectives());
+    }
+
+    #[test]
+    fn a_probe_reports_the_device_thread_s_panic_before_its_own() {
+        // the shape of CUDA's failure without a driver: the runtime's device thread panics,
+        // and the caller's receive then fails
+        let err = catching_panics(|| {
+            let thread = std::thread::spawn(|| -> u8 { panic!("Unable to load libcuda.so") });
+            thread.join().map_err(|_| "RecvError").unwrap()
+        })
+        .unwrap_err();
+        assert!(err.starts_with("Unable to load libcuda.so; then: "), "{err}");
+        assert!(err.contains("RecvError"), "{err}");
+        // no panic: the value, and the previous hook is back
+        assert_eq!(catching_panics(|| 7), Ok(7));
+        assert_eq!(catching_panics(|| -> u8 { panic!("once") }), Err("once".to_string()));
     }
 
     #[test]

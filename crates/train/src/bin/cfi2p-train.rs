@@ -30,7 +30,7 @@ struct Args {
     /// Continue the run in this folder from its last checkpoints.
     #[arg(long)]
     resume: Option<PathBuf>,
-    /// Compute backend (flex / ndarray / wgpu, as compiled in).
+    /// Compute backend (flex / ndarray / wgpu / cuda, as compiled in).
     #[arg(long, default_value = "flex")]
     backend: Backend,
 }
