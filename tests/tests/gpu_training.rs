@@ -51,7 +51,7 @@ fn run(backend: Backend) -> (PathBuf, StageOutcome, StageOutcome) {
 }
 
 /// `(stage, step, host reads, fine candidates)` of every train line.
-fn host_reads(run: &Path) -> Vec<(String, usize, Option<u64>, Option<usize>)> {
+fn step_counts(run: &Path) -> Vec<(String, usize, Option<u64>, Option<usize>)> {
     let lines = read_jsonl(&run.join("metrics.jsonl")).unwrap();
     lines
         .into_iter()
@@ -86,7 +86,7 @@ fn tiny_coarse_and_fine_steps_on_the_gpu_match_flex() {
     let (run_gpu, coarse_gpu, fine_gpu) = run(gpu);
     assert_close("coarse", &coarse_flex.train_losses, &coarse_gpu.train_losses);
     assert_close("fine", &fine_flex.train_losses, &fine_gpu.train_losses);
-    let (reads_flex, reads_gpu) = (host_reads(&run_flex), host_reads(&run_gpu));
+    let (reads_flex, reads_gpu) = (step_counts(&run_flex), step_counts(&run_gpu));
     eprintln!("host reads per step: flex {reads_flex:?}, {gpu} {reads_gpu:?}");
     assert!(reads_flex.iter().all(|(_, _, r, _)| r.is_some_and(|r| r > 0)));
     // the GPU runs the reference compositions where flex has host kernels: neither may read

@@ -188,7 +188,7 @@ fn probe(device: &Device) -> Result<(), String> {
     }
 }
 
-/// Runs `f`, turning a panic into the text of every panic seen meanwhile, first first.
+/// Runs `f`; a panic becomes the text of every panic seen while it ran, in order.
 ///
 /// The runtimes report a missing device by panicking, often on their own device thread: that
 /// thread's message is the cause (CUDA's: the driver library that would not load), and the
@@ -203,7 +203,7 @@ fn catching_panics<T>(f: impl FnOnce() -> T + std::panic::UnwindSafe) -> Result<
     let sink = std::sync::Arc::clone(&messages);
     let hook = std::panic::take_hook();
     std::panic::set_hook(Box::new(move |info| {
-        let text = info.payload_as_str().unwrap_or("the runtime panicked").to_string();
+        let text = panic_message(info.payload(), "the runtime panicked");
         let mut seen = sink.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
         if !seen.contains(&text) {
             seen.push(text);

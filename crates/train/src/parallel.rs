@@ -11,8 +11,8 @@
 //!   for a loss that sums over the batch, `[supervision.loss]`) before the optimiser step, in
 //!   module order on every rank, so every replica applies the same step. The reduced gradients
 //!   are identical on every rank, so the non-finite check after the reduction agrees
-//!   everywhere. A parameter that one replica's shard gives no
-//!   gradient is reduced with zeros there: the step is that of the mean of the shards' losses.
+//!   everywhere. A parameter that one replica's shard gives no gradient is reduced with zeros
+//!   there: the step is that of the mean of the shards' losses.
 //!   Ranks agree on which parameters to reduce (their ids) through the host before reducing.
 //! - **Lockstep.** The loop thread drives the replicas step by step. Only scalars (losses,
 //!   counts, sample names) and parameter ids go through the host. A non-finite loss on any
@@ -524,12 +524,10 @@ impl<M: Trainable> Replica<'_, M> {
                 Ok(Reply::Stepped { bad: Vec::new(), reads })
             }
             Command::Proceed(true) => {
-                let model = self.model.as_ref().expect("the model is back after each step");
-                let pending = self.pending.as_mut().ok_or_else(unexpected)?;
-                let grads =
-                    GradientsParams::from_grads(pending.step.loss.clone().backward(), model);
-                let ids = gradient_ids(model, &grads);
-                pending.grads = Some(grads);
+                let loss = self.pending.as_ref().ok_or_else(unexpected)?.step.loss.clone();
+                let grads = GradientsParams::from_grads(loss.backward(), self.model());
+                let ids = gradient_ids(self.model(), &grads);
+                self.pending.as_mut().ok_or_else(unexpected)?.grads = Some(grads);
                 Ok(Reply::Grads(ids))
             }
             Command::Reduce(ids) => {
