@@ -7,9 +7,9 @@
 //!
 //! | op | reference | kernels |
 //! |---|---|---|
-//! | [`attention()`] | explicit softmax · V (training), Burn's fused op (inference) | host loop (CPU inference) |
-//! | [`mlp_gelu()`] | Burn's linears and GELU | fused, chunked host GEMMs (CPU inference) |
-//! | [`log_optimal_transport()`] | log-domain Sinkhorn on tensors | exp-domain f64 host loop (CPU inference) |
+//! | [`attention()`] | explicit softmax · V (training), Burn's fused op (inference) | host loop (CPU inference); the same with the dropout fused in + backward (flex autodiff) |
+//! | [`mlp_gelu()`] | Burn's linears and GELU | fused, chunked host GEMMs (CPU inference); the same with both dropouts + backward (flex autodiff) |
+//! | [`log_optimal_transport()`] | log-domain Sinkhorn on tensors | exp-domain f64 host loop (CPU inference); the same keeping its scalings + backward (flex autodiff) |
 //! | [`batch_norm_train()`] | Burn's `batch_norm_train` | host forward + backward (flex autodiff) |
 //! | [`conv2d()`] | `Conv2d::forward` | im2col × GEMM weight gradient (flex autodiff) |
 //! | [`group_softmax_sum()`] | gathers and scatters | fused host op + backward (flex) |
@@ -22,6 +22,9 @@
 //! implies `host`), `ndarray` lets `host` recognise ndarray devices. The binaries' crate
 //! enables them.
 //!
+//! The fused training kernels draw their dropout masks from a counter-based generator keyed
+//! by the row (`dropout`), seeded from the device's generator once per call.
+//!
 //! [`readback`] counts the device → host reads of the model and training path (the host
 //! kernels' own reads aside), so the GPU paths' transfers per step are measured, not assumed.
 //!
@@ -33,6 +36,8 @@
 pub mod attention;
 pub mod batch_norm;
 pub mod conv2d;
+#[cfg(feature = "flex")]
+mod dropout;
 #[cfg(feature = "flex")]
 mod flex;
 pub mod group_softmax_sum;

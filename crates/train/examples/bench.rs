@@ -2,7 +2,9 @@
 //! coarse forward, fine forward, test-time extraction, total, peak memory, parameter count,
 //! a coarse training step (forward + backward + Adam) at the batch sizes given and a fine
 //! training step at batch 3 (`--fine-batch`, 0 to skip), each with the
-//! device → host reads it made (`cfi2p_kernels::readback`: on a GPU, transfers).
+//! device → host reads it made (`cfi2p_kernels::readback`: on a GPU, transfers); then the fine
+//! step's breakdown (each stage's forward, the masked blocks' backward against the whole) and
+//! its OT alone under autodiff at the step's size.
 //!
 //! ```sh
 //! RAYON_NUM_THREADS=2 cargo run --release -p cfi2p-train --example bench -- [--backend flex] [--train-batches 1,8] [--fine-batch 3] [--runs 3] [--only eval|train]
@@ -165,12 +167,15 @@ fn bench_fine_train(
     }
     let mut optim = adam();
     let batch = replicate(input, b, &ad);
+    let mut ot_shape = [0; 3];
     for step in 0..2 {
         let t = Instant::now();
         let before = readback::on_this_thread();
         let replay = SamplingReplay { seed: step, ..Default::default() };
         let out = model.forward(batch.clone(), &Candidates::Predicted, &replay);
         let candidates = out.sampling.b_idx.len();
+        let [_, m1, n1] = out.fine_log_assign.dims();
+        ot_shape = [candidates, m1 - 1, n1 - 1];
         let loss = out.fine_log_assign.mean();
         let _ = readback::scalar(loss.clone());
         let t_fwd = t.elapsed().as_secs_f64();
@@ -191,6 +196,102 @@ fn bench_fine_train(
         }
     }
     println!("peak RSS after the fine step: {:.0} MiB", peak_rss_mib());
+    fine_train_breakdown(&model, &batch);
+    fine_ot_alone(&ad, ot_shape, config.sinkhorn_iters);
+}
+
+/// Where a fine training step's time goes: each stage's forward, and the backward of the
+/// masked blocks + OT on their own (from detached candidate tokens) against the whole.
+fn fine_train_breakdown(model: &cfi2p_model::fine::FineI2P, batch: &FineInput) {
+    let t = Instant::now();
+    let coarse = model.run_coarse(batch.coarse.clone());
+    let _ = coarse.pt_feat.clone().into_data();
+    let t_coarse = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let (feats, _) = model.features(
+        &coarse,
+        batch.coarse.pt2node.clone(),
+        batch.coarse.node2proxy.clone(),
+        Tape::Off,
+    );
+    let _ = feats.pt_feat_fine.clone().into_data();
+    let t_feat = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let scores = model.coarse_scores(&coarse.log_assign, &Candidates::Predicted);
+    let sampling = model.sample(
+        scores,
+        &Candidates::Predicted,
+        batch,
+        &SamplingReplay::default(),
+        coarse.img_feat.dims()[3],
+    );
+    let tokens = model.gather_tokens(&feats, &sampling);
+    let _ = tokens.pts.clone().into_data();
+    let t_sample = t.elapsed().as_secs_f64();
+    // the blocks from detached tokens, so their backward can be timed alone
+    let detached = cfi2p_model::fine::CandidateTokens {
+        pix: tokens.pix.clone().detach().require_grad(),
+        pts: tokens.pts.clone().detach().require_grad(),
+    };
+    let t = Instant::now();
+    let (matched, _) = model.match_candidates(
+        detached,
+        sampling.pixel_mask.clone(),
+        sampling.pt_mask.clone(),
+        Tape::Off,
+    );
+    let loss = matched.fine_log_assign.mean();
+    let _ = readback::scalar(loss.clone());
+    let t_match = t.elapsed().as_secs_f64();
+    let t = Instant::now();
+    let _ = loss.backward();
+    let t_match_bwd = t.elapsed().as_secs_f64();
+    // the whole backward, features included
+    let (matched, _) =
+        model.match_candidates(tokens, sampling.pixel_mask, sampling.pt_mask, Tape::Off);
+    let loss = matched.fine_log_assign.mean();
+    let _ = readback::scalar(loss.clone());
+    let t = Instant::now();
+    let _ = loss.backward();
+    let t_bwd = t.elapsed().as_secs_f64();
+    println!(
+        "fine step breakdown (forward): frozen coarse {t_coarse:.3} s, features {t_feat:.3} s, sampling+gather {t_sample:.3} s, masked blocks + OT {t_match:.3} s"
+    );
+    println!(
+        "fine step breakdown (backward): masked blocks + OT {t_match_bwd:.3} s of {t_bwd:.3} s"
+    );
+}
+
+/// The fine OT of a training step on its own (forward and backward at the step's
+/// `[L, k·p², n]`, masked rows and columns as the stage writes them): the part of the fine
+/// step that the masked blocks do not account for.
+fn fine_ot_alone(ad: &Device, [l, m, n]: [usize; 3], iters: usize) {
+    let scores = Tensor::<3>::random([l, m, n], Distribution::Normal(0.0, 3.0), ad);
+    // a quarter of the pixels and points invalid, as random patch fills and short sets give
+    let rows = Tensor::<3>::random([l, m, 1], Distribution::Default, ad).lower_elem(0.25);
+    let cols = Tensor::<3>::random([l, 1, n], Distribution::Default, ad).lower_elem(0.25);
+    let scores = scores
+        .mask_fill(rows.expand([l, m, n]), -1e6)
+        .mask_fill(cols.expand([l, m, n]), -1e6)
+        .detach()
+        .require_grad();
+    let alpha = Tensor::<1>::from_floats([1.0], ad).require_grad();
+    for step in 0..2 {
+        let t = Instant::now();
+        let z = cfi2p_kernels::log_optimal_transport(scores.clone(), alpha.clone(), iters);
+        let loss = z.mean();
+        let _ = readback::scalar(loss.clone());
+        let t_fwd = t.elapsed().as_secs_f64();
+        let grads = loss.backward();
+        let _ = scores.grad(&grads).map(|g| g.into_data());
+        let t_bwd = t.elapsed().as_secs_f64() - t_fwd;
+        if step == 1 {
+            println!(
+                "fine OT alone under autodiff (L = {l}, {m} × {n}, {iters} iterations): forward {t_fwd:.3} s, backward {t_bwd:.3} s"
+            );
+        }
+    }
+    println!("peak RSS after the fine OT: {:.0} MiB", peak_rss_mib());
 }
 
 fn bench_eval(

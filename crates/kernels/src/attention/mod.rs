@@ -3,10 +3,16 @@
 //! - [`reference`]: the explicit composition (training: dropout on the probabilities) and
 //!   Burn's fused op (inference elsewhere);
 //! - [`host`]: the host kernel for inference on a CPU device. The fine stage's blocks have 8
-//!   heads of width 8, where Burn's fused attention runs hundreds of tiny GEMMs per block.
+//!   heads of width 8, where Burn's fused attention runs hundreds of tiny GEMMs per block;
+//! - `train` + `backward` (flex autodiff): the same row passes with the dropout fused in, and
+//!   a backward pass that recomputes the probabilities instead of keeping them.
 
+#[cfg(feature = "flex")]
+mod backward;
 pub mod host;
 pub mod reference;
+#[cfg(feature = "flex")]
+mod train;
 
 use burn::nn::Dropout;
 use burn::prelude::*;
@@ -31,6 +37,9 @@ pub fn attention(
     match Target::of(&device) {
         #[cfg(feature = "host")]
         Target::HostInference => host::attention_host(q, k, v, num_head, scale),
+        #[cfg(feature = "flex")]
+        Target::FlexAutodiff => train::attention_train((&q, &k, &v), num_head, scale, dropout)
+            .unwrap_or_else(|| reference::attention(q, k, v, num_head, scale, dropout)),
         _ if device.is_autodiff() => reference::attention(q, k, v, num_head, scale, dropout),
         // inference (dropout is the identity there)
         _ => reference::attention_fused(q, k, v, num_head, scale),
@@ -82,6 +91,95 @@ mod tests {
         assert!(max_abs(ours, reference.clone()) < TOLERANCE);
         // and the dispatcher takes it on a CPU device without autodiff
         assert!(max_abs(attention(q, k, v, 2, 0.37, &off), reference) < TOLERANCE);
+    }
+
+    /// The training kernel's gradients against the composition's: f32 sums over ≤ 13 keys
+    /// in another order, through the softmax's backward.
+    #[cfg(feature = "flex")]
+    const GRAD_TOLERANCE: f32 = 1e-4;
+
+    #[cfg(feature = "flex")]
+    fn tracked(device: &Device) -> [Tensor<3>; 3] {
+        inputs(device).map(|t| t.require_grad())
+    }
+
+    /// The reference with the kernel's dropout multipliers applied to the probabilities.
+    #[cfg(feature = "flex")]
+    fn reference_with_mask(
+        [q, k, v]: [Tensor<3>; 3],
+        num_head: usize,
+        scale: f64,
+        mask: crate::dropout::DropMask,
+    ) -> Tensor<3> {
+        let [b, l, d] = q.dims();
+        let s = k.dims()[1];
+        let heads = |x: Tensor<3>, rows: usize| {
+            x.reshape([b, rows, num_head, d / num_head]).swap_dims(1, 2)
+        };
+        let (q, k, v) = (heads(q, l), heads(k, s), heads(v, s));
+        let mut keep = vec![0f32; b * num_head * l * s];
+        for (row, out) in keep.chunks_exact_mut(s).enumerate() {
+            mask.row(row as u64, out);
+        }
+        let keep = Tensor::<4>::from_data(TensorData::new(keep, [b, num_head, l, s]), &q.device());
+        let p = burn::tensor::activation::softmax(q.matmul(k.swap_dims(2, 3)).mul_scalar(scale), 3);
+        (p * keep).matmul(v).swap_dims(1, 2).reshape([b, l, d])
+    }
+
+    #[cfg(feature = "flex")]
+    fn grads_agree(ours: Tensor<3>, reference: Tensor<3>, inputs: &[Tensor<3>; 3]) {
+        let w = Tensor::<3>::random(ours.dims(), Distribution::Default, &ours.device());
+        let g_ours = (ours * w.clone()).sum().backward();
+        let g_ref = (reference * w).sum().backward();
+        for (x, name) in inputs.iter().zip(["q", "k", "v"]) {
+            let (a, b) = (x.grad(&g_ours).unwrap(), x.grad(&g_ref).unwrap());
+            let scale = b.clone().abs().max().into_scalar::<f32>();
+            let diff = (a - b).abs().max().into_scalar::<f32>() / scale;
+            assert!(diff < GRAD_TOLERANCE, "d{name}: {diff}");
+        }
+    }
+
+    #[cfg(feature = "flex")]
+    #[test]
+    fn training_kernel_equals_the_reference_without_dropout() {
+        let device = Device::flex().autodiff();
+        let qkv = tracked(&device);
+        let [q, k, v] = qkv.clone();
+        let off = DropoutConfig::new(0.0).init();
+        let ours = train::attention_train((&q, &k, &v), 2, 0.37, &off).expect("flex autodiff");
+        let reference = reference::attention(q.clone(), k.clone(), v.clone(), 2, 0.37, &off);
+        assert_eq!(ours.dims(), [3, 5, 14]);
+        assert!(max_abs(ours.clone(), reference.clone()) < TOLERANCE);
+        // and the dispatcher takes it on flex autodiff
+        assert_eq!(max_abs(attention(q, k, v, 2, 0.37, &off), ours.clone()), 0.0);
+        grads_agree(ours, reference, &qkv);
+    }
+
+    #[cfg(feature = "flex")]
+    #[test]
+    fn training_kernel_equals_the_reference_with_its_dropout_mask() {
+        let device = Device::flex().autodiff();
+        let qkv = tracked(&device);
+        let [q, k, v] = qkv.clone();
+        let mask = crate::dropout::DropMask::new(0.3, 0x5EED);
+        let ours = train::attention_train_masked((&q, &k, &v), 2, 0.37, mask);
+        let reference = reference_with_mask(qkv.clone(), 2, 0.37, mask);
+        assert!(max_abs(ours.clone(), reference.clone()) < TOLERANCE);
+        grads_agree(ours, reference, &qkv);
+    }
+
+    #[cfg(feature = "flex")]
+    #[test]
+    fn training_dropout_draws_a_new_mask_each_call() {
+        // (the seed comes from the device's generator, shared by every test of this binary,
+        // so only "another call, another mask" is checked here; the trainer's resume test
+        // checks that seeding the device replays a run exactly)
+        let device = Device::flex().autodiff();
+        let [q, k, v] = inputs(&device);
+        let on = DropoutConfig::new(0.5).init();
+        let a = attention(q.clone(), k.clone(), v.clone(), 2, 0.37, &on);
+        let b = attention(q, k, v, 2, 0.37, &on);
+        assert!(max_abs(a, b) > 1e-3);
     }
 
     #[test]

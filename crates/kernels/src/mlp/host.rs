@@ -74,12 +74,12 @@ fn gelu_bias_in_place(v: &mut [f32], bias: &[f32]) {
 /// Exact-form GELU `x/2 · (1 + erf(x/√2))` with erf from Abramowitz–Stegun 7.1.26
 /// (|error| ≤ 1.5e-7) and a branch-free exp, so the loop vectorises.
 #[inline(always)]
-fn gelu(x: f32) -> f32 {
+pub(crate) fn gelu(x: f32) -> f32 {
     0.5 * x * (1.0 + erf(x * std::f32::consts::FRAC_1_SQRT_2))
 }
 
 #[inline(always)]
-fn erf(x: f32) -> f32 {
+pub(crate) fn erf(x: f32) -> f32 {
     const P: f32 = 0.327_591_1;
     const A: [f32; 5] = [0.254_829_6, -0.284_496_74, 1.421_413_8, -1.453_152_1, 1.061_405_4];
     let z = x.abs();

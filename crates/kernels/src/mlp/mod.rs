@@ -2,10 +2,16 @@
 //!
 //! - [`reference`]: Burn's linear layers and GELU;
 //! - [`host`]: one fused, token-chunked host pass for inference on a CPU device (Burn's GELU on
-//!   flex is a scalar `erff` per element: 40 % of the fine stage's masked blocks).
+//!   flex is a scalar `erff` per element: 40 % of the fine stage's masked blocks);
+//! - `train` + `backward` (flex autodiff): the same chunks with both dropouts fused in, and a
+//!   backward pass that recomputes each chunk's hidden activation instead of keeping it.
 
+#[cfg(feature = "flex")]
+mod backward;
 pub mod host;
 pub mod reference;
+#[cfg(feature = "flex")]
+mod train;
 
 use burn::nn::{Dropout, Linear};
 use burn::prelude::*;
@@ -22,6 +28,9 @@ pub fn mlp_gelu(x: Tensor<3>, fc1: &Linear, fc2: &Linear, dropout: &Dropout) -> 
         // inference: dropout is the identity
         #[cfg(feature = "host")]
         Target::HostInference => host::mlp_gelu_host(x, fc1, fc2),
+        #[cfg(feature = "flex")]
+        Target::FlexAutodiff => train::mlp_gelu_train(&x, fc1, fc2, dropout)
+            .unwrap_or_else(|| reference::mlp_gelu(x, fc1, fc2, dropout)),
         _ => reference::mlp_gelu(x, fc1, fc2, dropout),
     }
 }
@@ -32,6 +41,108 @@ mod tests {
     use burn::tensor::{Distribution, Tolerance};
 
     use super::*;
+
+    /// The training kernel against the composition: the A–S erf (1.5e-7) against `erff`, and
+    /// f32 GEMM sums over the hidden width in another order.
+    #[cfg(feature = "flex")]
+    const TRAIN_TOLERANCE: f32 = 1e-4;
+
+    #[cfg(feature = "flex")]
+    fn rel(a: Tensor<3>, b: Tensor<3>) -> f32 {
+        crate::testing::rel_diff(a, b)
+    }
+
+    #[cfg(feature = "flex")]
+    fn layers(device: &Device, [d, hidden]: [usize; 2]) -> (Linear, Linear) {
+        (LinearConfig::new(d, hidden).init(device), LinearConfig::new(hidden, d).init(device))
+    }
+
+    /// The gradients of x and of every parameter agree between two outputs of the same layers.
+    #[cfg(feature = "flex")]
+    fn grads_agree(ours: Tensor<3>, reference: Tensor<3>, x: &Tensor<3>, fc: [&Linear; 2]) {
+        let w = Tensor::<3>::random(ours.dims(), Distribution::Default, &ours.device());
+        let g_ours = (ours * w.clone()).sum().backward();
+        let g_ref = (reference * w).sum().backward();
+        let d = crate::testing::rel_diff(x.grad(&g_ours).unwrap(), x.grad(&g_ref).unwrap());
+        assert!(d < TRAIN_TOLERANCE, "dx {d}");
+        for (i, f) in fc.iter().enumerate() {
+            let (w, b) = (f.weight.val(), f.bias.as_ref().unwrap().val());
+            let dw = crate::testing::rel_diff(w.grad(&g_ours).unwrap(), w.grad(&g_ref).unwrap());
+            let db = crate::testing::rel_diff(b.grad(&g_ours).unwrap(), b.grad(&g_ref).unwrap());
+            assert!(dw < TRAIN_TOLERANCE && db < TRAIN_TOLERANCE, "fc{}: dW {dw}, db {db}", i + 1);
+        }
+    }
+
+    #[cfg(feature = "flex")]
+    #[test]
+    fn training_kernel_equals_the_reference_without_dropout() {
+        let device = Device::flex().autodiff();
+        // 3 · 133 tokens: three full chunks and a partial one, over more than one group
+        let [b, l, d, hidden] = [3, 133, 8, 20];
+        let (fc1, fc2) = layers(&device, [d, hidden]);
+        let off = DropoutConfig::new(0.0).init();
+        let x =
+            Tensor::<3>::random([b, l, d], Distribution::Normal(0.0, 2.0), &device).require_grad();
+        let ours = train::mlp_gelu_train(&x, &fc1, &fc2, &off).expect("flex autodiff");
+        let reference = reference::mlp_gelu(x.clone(), &fc1, &fc2, &off);
+        assert_eq!(ours.dims(), [b, l, d]);
+        assert!(rel(ours.clone(), reference.clone()) < TRAIN_TOLERANCE);
+        assert_eq!(rel(mlp_gelu(x.clone(), &fc1, &fc2, &off), ours.clone()), 0.0, "dispatched");
+        grads_agree(ours, reference, &x, [&fc1, &fc2]);
+    }
+
+    #[cfg(feature = "flex")]
+    #[test]
+    fn training_kernel_equals_the_reference_with_its_dropout_masks() {
+        use crate::dropout::DropMask;
+        let device = Device::flex().autodiff();
+        let [b, l, d, hidden] = [2, 70, 6, 11];
+        let (fc1, fc2) = layers(&device, [d, hidden]);
+        let x =
+            Tensor::<3>::random([b, l, d], Distribution::Normal(0.0, 2.0), &device).require_grad();
+        let masks = [DropMask::new(0.3, 21), DropMask::new(0.3, 21).next()];
+        let linears = [
+            (fc1.weight.val(), fc1.bias.as_ref().unwrap().val()),
+            (fc2.weight.val(), fc2.bias.as_ref().unwrap().val()),
+        ];
+        let ours = train::mlp_gelu_train_masked(&x, linears, masks);
+        // the composition with the same multipliers, token by token
+        let keep = |mask: DropMask, width: usize| {
+            let mut v = vec![0f32; b * l * width];
+            for (row, out) in v.chunks_exact_mut(width).enumerate() {
+                mask.row(row as u64, out);
+            }
+            Tensor::<3>::from_data(TensorData::new(v, [b, l, width]), &device)
+        };
+        let h = burn::tensor::activation::gelu(fc1.forward(x.clone())) * keep(masks[0], hidden);
+        let reference = fc2.forward(h) * keep(masks[1], d);
+        assert!(rel(ours.clone(), reference.clone()) < TRAIN_TOLERANCE);
+        grads_agree(ours, reference, &x, [&fc1, &fc2]);
+    }
+
+    #[cfg(feature = "flex")]
+    #[test]
+    fn training_kernel_is_deterministic_whatever_the_scheduling() {
+        use crate::dropout::DropMask;
+        let device = Device::flex().autodiff();
+        let [b, l, d, hidden] = [4, 300, 8, 24];
+        let (fc1, fc2) = layers(&device, [d, hidden]);
+        let x = Tensor::<3>::random([b, l, d], Distribution::Default, &device).require_grad();
+        let masks = [DropMask::new(0.2, 5), DropMask::new(0.2, 5).next()];
+        let run = || {
+            let linears = [
+                (fc1.weight.val(), fc1.bias.as_ref().unwrap().val()),
+                (fc2.weight.val(), fc2.bias.as_ref().unwrap().val()),
+            ];
+            let y = train::mlp_gelu_train_masked(&x, linears, masks);
+            let g = y.clone().sum().backward();
+            (y, fc1.weight.val().grad(&g).unwrap())
+        };
+        let (y1, g1) = run();
+        let (y2, g2) = rayon::ThreadPoolBuilder::new().num_threads(3).build().unwrap().install(run);
+        assert_eq!(rel(y1, y2), 0.0);
+        assert_eq!(crate::testing::rel_diff(g1, g2), 0.0, "fc1's weight gradient, 3 threads");
+    }
 
     #[test]
     fn the_dispatcher_equals_the_reference() {

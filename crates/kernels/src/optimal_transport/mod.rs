@@ -3,11 +3,17 @@
 //!
 //! - [`reference`]: log-domain Sinkhorn on tensors (training, and devices without a host
 //!   kernel);
-//! - [`host`]: exp-domain iterations in f64 for inference on a CPU device.
+//! - [`host`]: exp-domain iterations in f64 for inference on a CPU device;
+//! - `train` + `backward` (flex autodiff): the same iterations, their scalings kept, and a
+//!   hand-written backward pass that replays them in reverse.
 
+#[cfg(feature = "flex")]
+mod backward;
 #[cfg(feature = "host")]
 pub mod host;
 pub mod reference;
+#[cfg(feature = "flex")]
+mod train;
 
 use burn::prelude::*;
 
@@ -25,6 +31,12 @@ pub fn log_optimal_transport(scores: Tensor<3>, alpha: Tensor<1>, iters: usize) 
     #[cfg(feature = "host")]
     if Target::of(&scores.device()) == Target::HostInference
         && let Some(out) = host::log_optimal_transport_host(scores.clone(), alpha.clone(), iters)
+    {
+        return out;
+    }
+    #[cfg(feature = "flex")]
+    if Target::of(&scores.device()) == Target::FlexAutodiff
+        && let Some(out) = train::log_optimal_transport_train(&scores, &alpha, iters)
     {
         return out;
     }
@@ -59,6 +71,81 @@ mod tests {
             // the masked entries stay at −1e6 up to its f32 resolution
             host.into_data().assert_approx_eq::<f32>(&tensor.into_data(), Tolerance::absolute(0.2));
         }
+    }
+
+    /// The kernel's f64 iterations against the reference's f32 log-sum-exps: the gradient
+    /// after 50 iterations of the reference carries ~1e-6 relative rounding per iteration.
+    #[cfg(feature = "flex")]
+    const TRAIN_GRAD_TOL: f32 = 1e-4;
+
+    /// Scores with masked rows and columns as the fine stage writes them, tracked.
+    #[cfg(feature = "flex")]
+    fn masked_scores(device: &Device, [b, m, n]: [usize; 3], spread: f64) -> Tensor<3> {
+        let scores = Tensor::<3>::random([b, m, n], Distribution::Normal(0.0, spread), device);
+        scores
+            .slice_assign([1..2, m - 2..m, 0..n], Tensor::<3>::full([1, 2, n], -1e6, device))
+            .slice_assign([2..3, 0..m, n - 2..n], Tensor::<3>::full([1, m, 2], -1e6, device))
+            .require_grad()
+    }
+
+    #[cfg(feature = "flex")]
+    #[test]
+    fn training_kernel_matches_the_reference_in_values_and_gradients() {
+        use super::reference::log_optimal_transport_tensor;
+        use crate::testing::rel_diff;
+        let device = Device::flex().autodiff();
+        let [b, m, n] = [3, 9, 6];
+        for iters in [1, 3, 50] {
+            let scores = masked_scores(&device, [b, m, n], 3.0);
+            let alpha = Tensor::<1>::from_floats([1.3], &device).require_grad();
+            let ours = train::log_optimal_transport_train(&scores, &alpha, iters)
+                .expect("flex autodiff path");
+            let reference = log_optimal_transport_tensor(scores.clone(), alpha.clone(), iters);
+            assert_eq!(ours.dims(), [b, m + 1, n + 1]);
+            ours.clone().exp().into_data().assert_approx_eq::<f32>(
+                &reference.clone().exp().into_data(),
+                Tolerance::absolute(1e-5),
+            );
+            // a loss that weighs every entry differently, as the NLL on W^c does
+            let w = Tensor::<3>::random([b, m + 1, n + 1], Distribution::Default, &device);
+            let g_ours = (ours * w.clone()).sum().backward();
+            let g_ref = (reference * w).sum().backward();
+            let (ds, ds_ref) = (scores.grad(&g_ours).unwrap(), scores.grad(&g_ref).unwrap());
+            assert!(rel_diff(ds, ds_ref) < TRAIN_GRAD_TOL, "{iters} iterations: scores");
+            let (da, da_ref) = (alpha.grad(&g_ours).unwrap(), alpha.grad(&g_ref).unwrap());
+            assert!(rel_diff(da, da_ref) < TRAIN_GRAD_TOL, "{iters} iterations: slack");
+        }
+    }
+
+    #[cfg(feature = "flex")]
+    #[test]
+    fn training_dispatch_falls_back_to_the_reference_outside_the_kernel_s_range() {
+        use super::reference::log_optimal_transport_tensor;
+        use crate::testing::rel_diff;
+        let device = Device::flex().autodiff();
+        // one score 1000 above the rest: every other row's scaling overflows in the exp domain
+        let scores = Tensor::<3>::zeros([1, 4, 3], &device)
+            .slice_assign([0..1, 0..1, 0..1], Tensor::<3>::full([1, 1, 1], 1000.0, &device))
+            .require_grad();
+        let alpha = Tensor::<1>::from_floats([0.5], &device).require_grad();
+        assert!(train::log_optimal_transport_train(&scores, &alpha, 10).is_none());
+        let dispatched = log_optimal_transport(scores.clone(), alpha.clone(), 10);
+        let reference = log_optimal_transport_tensor(scores.clone(), alpha.clone(), 10);
+        assert_eq!(rel_diff(dispatched.clone(), reference.clone()), 0.0, "the same composition");
+        let (g, g_ref) = (dispatched.sum().backward(), reference.sum().backward());
+        assert_eq!(rel_diff(scores.grad(&g).unwrap(), scores.grad(&g_ref).unwrap()), 0.0);
+    }
+
+    #[cfg(feature = "flex")]
+    #[test]
+    fn training_kernel_is_what_flex_autodiff_dispatches_to() {
+        use crate::testing::rel_diff;
+        let device = Device::flex().autodiff();
+        let scores = masked_scores(&device, [4, 7, 5], 2.0);
+        let alpha = Tensor::<1>::from_floats([1.0], &device).require_grad();
+        let ours = train::log_optimal_transport_train(&scores, &alpha, 20).unwrap();
+        let dispatched = log_optimal_transport(scores, alpha, 20);
+        assert_eq!(rel_diff(dispatched, ours), 0.0);
     }
 
     #[test]

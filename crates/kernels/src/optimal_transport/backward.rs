@@ -1,0 +1,125 @@
+//! The backward pass of [`super::train`]: the unrolled iterations in reverse, every
+//! log-sum-exp's softmax recomputed from `K` and the kept scalings.
+//!
+//! With `u^t = ln a^t − s`, `v^t = ln b^t`, the column update `v^t_j = ln ν_j − LSE_i(C_ij +
+//! u^t_i)` has the softmax `Q_ij = K_ij a^t_i b^t_j / ν_j`, the row update `u^t_i = ln μ_i −
+//! LSE_j(C_ij + v^{t−1}_j)` has `R_ij = K_ij a^t_i b^{t−1}_j / μ_i`. Going back from
+//! `g_u = Σ_j G_ij`, `g_v = Σ_i G_ij` (the output is `C + u^T + v^T − norm`), each iteration
+//! gives `g_u ← g_u − Q·g_v`, `g_v ← −Rᵀ·g_u` and adds `−Q ⊙ g_v − R ⊙ g_u` to `dC = G`. Both
+//! products are written as `K ⊙ (a βᵀ + α bᵀ)`, accumulated over the iterations and applied
+//! once: one pass over `K` per iteration.
+
+use std::sync::Arc;
+
+use burn_dispatch::backends::Flex;
+use burn_dispatch::backends::autodiff::checkpoint::base::Checkpointer;
+use burn_dispatch::backends::autodiff::grads::Gradients;
+use burn_dispatch::backends::autodiff::ops::{Backward, Ops};
+use multiversion::multiversion;
+use rayon::prelude::*;
+
+use super::train::{SinkhornTape, dot};
+use crate::flex::{contiguous, flex_from_vec, host_f32};
+
+/// The autodiff op of [`super::train::log_optimal_transport_train`] (parents: the scores and
+/// the slack score).
+#[derive(Debug)]
+pub(super) struct LogOtBackward;
+
+impl Backward<Flex, 2> for LogOtBackward {
+    type State = Arc<SinkhornTape>;
+
+    fn backward(self, ops: Ops<Self::State, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let [node_scores, node_alpha] = ops.parents;
+        let grad = contiguous(&grads.consume::<Flex>(&ops.node));
+        let g = host_f32(&grad);
+        let tape = ops.state;
+        let [bsz, m, n, iters] = tape.dims;
+        let (m1, n1) = (m + 1, n + 1);
+        let marginals = tape.marginals();
+        let mut dscores = vec![0f32; bsz * m * n];
+        // per item, then summed in item order (rayon's sum would depend on the scheduling)
+        let dalpha: Vec<f64> = dscores
+            .par_chunks_mut(m * n)
+            .enumerate()
+            .map(|(item, ds)| {
+                let c = item * m1 * n1..(item + 1) * m1 * n1;
+                backward_item(
+                    &g[c.clone()],
+                    &tape.k[c],
+                    &tape.a[item * iters * m1..(item + 1) * iters * m1],
+                    &tape.b[item * (iters + 1) * n1..(item + 1) * (iters + 1) * n1],
+                    ([m, n, iters], marginals),
+                    ds,
+                )
+            })
+            .collect();
+        let dalpha: f64 = dalpha.into_iter().sum();
+        if let Some(node) = node_scores {
+            grads.register::<Flex>(node.id, flex_from_vec(dscores, vec![bsz, m, n]));
+        }
+        if let Some(node) = node_alpha {
+            grads.register::<Flex>(node.id, flex_from_vec(vec![dalpha as f32], vec![1]));
+        }
+    }
+}
+
+/// One item: writes `dC` of the real entries into `ds` (`[m, n]`) and returns the dustbin
+/// entries' sum (the slack score's gradient).
+#[multiversion(targets("x86_64+avx512f+avx2+fma", "x86_64+avx2+fma", "aarch64+neon"))]
+fn backward_item(
+    g: &[f32],
+    k: &[f64],
+    a: &[f64],
+    b: &[f64],
+    ([m, n, iters], ([mu, mu_bin], [nu, nu_bin])): ([usize; 3], ([f64; 2], [f64; 2])),
+    ds: &mut [f32],
+) -> f64 {
+    let (m1, n1) = (m + 1, n + 1);
+    let mut gu = vec![0f64; m1];
+    let mut gv = vec![0f64; n1];
+    for (i, row) in g.chunks_exact(n1).enumerate() {
+        for (j, &v) in row.iter().enumerate() {
+            gu[i] += f64::from(v);
+            gv[j] += f64::from(v);
+        }
+    }
+    let mut acc = vec![0f64; m1 * n1];
+    let mut beta = vec![0f64; n1];
+    let mut kta = vec![0f64; n1];
+    for t in (1..=iters).rev() {
+        let a_t = &a[(t - 1) * m1..t * m1];
+        let (b_prev, b_t) = (&b[(t - 1) * n1..t * n1], &b[t * n1..(t + 1) * n1]);
+        for (j, be) in beta.iter_mut().enumerate() {
+            *be = gv[j] * b_t[j] / if j < n { nu } else { nu_bin };
+        }
+        kta.fill(0.0);
+        for (i, &ai) in a_t.iter().enumerate() {
+            let row = &k[i * n1..(i + 1) * n1];
+            // g_u of u^t: the output's (last iteration only) minus Q·g_v
+            let gu_i = gu[i] - ai * dot(row, &beta);
+            let alpha_i = gu_i * ai / if i < m { mu } else { mu_bin };
+            let acc_row = &mut acc[i * n1..(i + 1) * n1];
+            for j in 0..n1 {
+                kta[j] += row[j] * alpha_i;
+                acc_row[j] += ai * beta[j] + alpha_i * b_prev[j];
+            }
+        }
+        for (j, gvj) in gv.iter_mut().enumerate() {
+            *gvj = -b_prev[j] * kta[j];
+        }
+        gu.fill(0.0);
+    }
+    let mut dalpha = 0f64;
+    for i in 0..m1 {
+        for j in 0..n1 {
+            let d = f64::from(g[i * n1 + j]) - k[i * n1 + j] * acc[i * n1 + j];
+            if i < m && j < n {
+                ds[i * n + j] = d as f32;
+            } else {
+                dalpha += d;
+            }
+        }
+    }
+    dalpha
+}
