@@ -291,7 +291,6 @@ fn fine_ot_alone(ad: &Device, [l, m, n]: [usize; 3], iters: usize) {
             );
         }
     }
-    println!("peak RSS after the fine OT: {:.0} MiB", peak_rss_mib());
 }
 
 fn bench_eval(
