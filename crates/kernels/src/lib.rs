@@ -36,7 +36,7 @@
 pub mod attention;
 pub mod batch_norm;
 pub mod conv2d;
-#[cfg(feature = "flex")]
+#[cfg(feature = "host")]
 mod dropout;
 #[cfg(feature = "flex")]
 mod flex;

@@ -20,10 +20,10 @@ use burn::optim::GradientsParams;
 use burn::prelude::*;
 use burn::tensor::Distribution;
 use cfi2p_kernels::readback::{self, Readbacks};
-use cfi2p_model::coarse::CoarseInput;
+use cfi2p_model::coarse::{CoarseInput, CoarseOutput};
 use cfi2p_model::fine::{
-    Candidates, CountRule, ExtractionInput, FineI2PConfig, FineInput, SamplingReplay,
-    extract_correspondences,
+    CandidateTokens, Candidates, CountRule, ExtractionInput, FineI2P, FineI2PConfig, FineInput,
+    FineSampling, SamplingReplay, extract_correspondences,
 };
 use cfi2p_model::point::PointInput;
 use cfi2p_model::weights::{load_state_dict, num_parameters};
@@ -200,18 +200,21 @@ fn bench_fine_train(
     fine_ot_alone(&ad, ot_shape, config.sinkhorn_iters);
 }
 
-/// Where a fine training step's time goes: each stage's forward, and the backward of the
-/// masked blocks + OT on their own (from detached candidate tokens) against the whole.
-fn fine_train_breakdown(model: &cfi2p_model::fine::FineI2P, batch: &FineInput) {
-    let t = Instant::now();
-    let coarse = model.run_coarse(batch.coarse.clone());
-    let _ = coarse.pt_feat.clone().into_data();
-    let t_coarse = t.elapsed().as_secs_f64();
+/// The fine stage from the coarse outputs up to its candidate tokens, the features and the
+/// sampling with its gathers each timed (their results forced to the host).
+struct Staged {
+    sampling: FineSampling,
+    tokens: CandidateTokens,
+    t_feat: f64,
+    t_sample: f64,
+}
+
+fn stage_tokens(model: &FineI2P, coarse: &CoarseOutput, input: &FineInput) -> Staged {
     let t = Instant::now();
     let (feats, _) = model.features(
-        &coarse,
-        batch.coarse.pt2node.clone(),
-        batch.coarse.node2proxy.clone(),
+        coarse,
+        input.coarse.pt2node.clone(),
+        input.coarse.node2proxy.clone(),
         Tape::Off,
     );
     let _ = feats.pt_feat_fine.clone().into_data();
@@ -221,15 +224,26 @@ fn fine_train_breakdown(model: &cfi2p_model::fine::FineI2P, batch: &FineInput) {
     let sampling = model.sample(
         scores,
         &Candidates::Predicted,
-        batch,
+        input,
         &SamplingReplay::default(),
         coarse.img_feat.dims()[3],
     );
     let tokens = model.gather_tokens(&feats, &sampling);
     let _ = tokens.pts.clone().into_data();
-    let t_sample = t.elapsed().as_secs_f64();
+    Staged { sampling, tokens, t_feat, t_sample: t.elapsed().as_secs_f64() }
+}
+
+/// Where a fine training step's time goes: each stage's forward, and the backward of the
+/// masked blocks + OT on their own (from detached candidate tokens) and of the whole fine
+/// stage, each after its own forward (separate runs: the two need not add up).
+fn fine_train_breakdown(model: &FineI2P, batch: &FineInput) {
+    let t = Instant::now();
+    let coarse = model.run_coarse(batch.coarse.clone());
+    let _ = coarse.pt_feat.clone().into_data();
+    let t_coarse = t.elapsed().as_secs_f64();
+    let Staged { sampling, tokens, t_feat, t_sample } = stage_tokens(model, &coarse, batch);
     // the blocks from detached tokens, so their backward can be timed alone
-    let detached = cfi2p_model::fine::CandidateTokens {
+    let detached = CandidateTokens {
         pix: tokens.pix.clone().detach().require_grad(),
         pts: tokens.pts.clone().detach().require_grad(),
     };
@@ -258,7 +272,7 @@ fn fine_train_breakdown(model: &cfi2p_model::fine::FineI2P, batch: &FineInput) {
         "fine step breakdown (forward): frozen coarse {t_coarse:.3} s, features {t_feat:.3} s, sampling+gather {t_sample:.3} s, masked blocks + OT {t_match:.3} s"
     );
     println!(
-        "fine step breakdown (backward): masked blocks + OT {t_match_bwd:.3} s of {t_bwd:.3} s"
+        "fine step breakdown (backward, each after its own forward): masked blocks + OT alone {t_match_bwd:.3} s, the whole fine stage {t_bwd:.3} s"
     );
 }
 
@@ -293,12 +307,7 @@ fn fine_ot_alone(ad: &Device, [l, m, n]: [usize; 3], iters: usize) {
     }
 }
 
-fn bench_eval(
-    model: &cfi2p_model::fine::FineI2P,
-    config: &FineI2PConfig,
-    input: &FineInput,
-    runs: usize,
-) {
+fn bench_eval(model: &FineI2P, config: &FineI2PConfig, input: &FineInput, runs: usize) {
     let (mut t_coarse, mut t_fine, mut t_extract) = (Vec::new(), Vec::new(), Vec::new());
     let mut candidates = 0;
     let mut kept = 0;
@@ -355,29 +364,7 @@ fn bench_eval(
 
     // breakdown of the fine stage (one run)
     let coarse_out = model.coarse_model.forward(input.coarse.clone());
-    let t = Instant::now();
-    let (feats, _) = model.features(
-        &coarse_out,
-        input.coarse.pt2node.clone(),
-        input.coarse.node2proxy.clone(),
-        Tape::Off,
-    );
-    let _ = feats.pt_feat_fine.clone().into_data();
-    let t_feat = t.elapsed().as_secs_f64();
-    let [b1, ni1, np1] = coarse_out.log_assign.dims();
-    let scores = coarse_out.log_assign.clone().slice([0..b1, 0..ni1 - 1, 0..np1 - 1]).exp();
-    let scores = scores.clone().mask_fill(scores.lower_elem(config.coarse_matching_thres), 0.0);
-    let t = Instant::now();
-    let sampling = model.sample(
-        scores,
-        &Candidates::Predicted,
-        input,
-        &SamplingReplay::default(),
-        coarse_out.img_feat.dims()[3],
-    );
-    let tokens = model.gather_tokens(&feats, &sampling);
-    let _ = tokens.pts.clone().into_data();
-    let t_sample = t.elapsed().as_secs_f64();
+    let Staged { sampling, tokens, t_feat, t_sample } = stage_tokens(model, &coarse_out, input);
     let t = Instant::now();
     let (matched, _) = model.match_candidates(
         tokens,

@@ -13,7 +13,8 @@ use burn_dispatch::backends::autodiff::ops::{Backward, Ops};
 use multiversion::multiversion;
 use rayon::prelude::*;
 
-use super::train::{AttentionTape, Dims, head_inputs, probabilities};
+use super::host::{Dims, head_inputs, probabilities};
+use super::train::AttentionTape;
 use crate::dropout::DropMask;
 use crate::flex::{contiguous, flex_from_vec, host_f32};
 use crate::math::lanes;

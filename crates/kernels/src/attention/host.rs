@@ -1,9 +1,11 @@
-//! The host kernel: every query row one pass over the keys stored transposed.
+//! The host kernel: every query row one pass over the keys stored transposed, with an
+//! optional dropout of the probabilities (the training kernel's forward, `super::train`).
 
 use burn::prelude::*;
 use multiversion::multiversion;
 use rayon::prelude::*;
 
+use crate::dropout::DropMask;
 use crate::math::{exp_non_positive, lanes};
 
 /// Multi-head softmax attention `softmax(q_h k_hᵀ · scale) v_h` on the host, for inference on
@@ -32,56 +34,151 @@ pub(crate) fn attention_host(
     let device = q.device();
     let host = |t: Tensor<3>| t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
     let (qs, ks, vs) = (host(q), host(k), host(v));
-    let scale = scale as f32;
-    let mut out = vec![0f32; b * l * d];
-    out.par_chunks_mut((l * d).max(1)).enumerate().for_each(|(bi, out)| {
-        let qb = &qs[bi * l * d..(bi + 1) * l * d];
-        let (kb, vb) = (&ks[bi * s * d..(bi + 1) * s * d], &vs[bi * s * d..(bi + 1) * s * d]);
-        attend_sample(qb, kb, vb, out, [l, s, d, num_head], scale);
-    });
+    let dims = Dims { b, l, s, d, h: num_head };
+    let (out, _, _) = forward_host((&qs, &ks, &vs), dims, scale as f32, DropMask::new(0.0, 0));
     Tensor::<3>::from_data(TensorData::new(out, [b, l, d]), &device)
 }
 
-/// One sample's attention, all heads (see [`attention_host`]); compiled for AVX-512 and AVX2
-/// besides the baseline, picked at run time. Keys and values are transposed per head
-/// (`[hd, S]`) so the scores, the exp and the weighted sums run along contiguous rows.
+/// Sizes of one call: batch, query rows, key rows, width, heads.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Dims {
+    pub b: usize,
+    pub l: usize,
+    pub s: usize,
+    pub d: usize,
+    pub h: usize,
+}
+
+impl Dims {
+    pub(super) fn hd(&self) -> usize {
+        self.d / self.h
+    }
+}
+
+/// Head `h` of sample `bi`: the queries times `scale` (`[L, hd]`), the keys and the values
+/// transposed (`[hd, S]`).
+pub(super) fn head_inputs(
+    (q, k, v): (&[f32], &[f32], &[f32]),
+    dims: Dims,
+    bi: usize,
+    h: usize,
+    scale: f32,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let Dims { l, s, d, .. } = dims;
+    let hd = dims.hd();
+    let mut qh = vec![0f32; l * hd];
+    for i in 0..l {
+        let src = &q[(bi * l + i) * d + h * hd..(bi * l + i) * d + (h + 1) * hd];
+        for (dst, &x) in qh[i * hd..(i + 1) * hd].iter_mut().zip(src) {
+            *dst = x * scale;
+        }
+    }
+    let (mut kt, mut vt) = (vec![0f32; hd * s], vec![0f32; hd * s]);
+    for j in 0..s {
+        let row = (bi * s + j) * d + h * hd;
+        for c in 0..hd {
+            kt[c * s + j] = k[row + c];
+            vt[c * s + j] = v[row + c];
+        }
+    }
+    (qh, kt, vt)
+}
+
+/// Row `i`'s probabilities into `p` from the scaled query and the transposed keys, shifted
+/// by `max` and scaled by `inv` when given, else computing and returning them.
+#[inline(always)]
+pub(super) fn probabilities(
+    qi: &[f32],
+    kt: &[f32],
+    p: &mut [f32],
+    saved: Option<(f32, f32)>,
+) -> (f32, f32) {
+    let s = p.len();
+    p.fill(0.0);
+    for (c, &qc) in qi.iter().enumerate() {
+        for (pj, &kv) in p.iter_mut().zip(&kt[c * s..(c + 1) * s]) {
+            *pj += qc * kv;
+        }
+    }
+    let (max, inv) = match saved {
+        Some(mi) => {
+            for pj in p.iter_mut() {
+                *pj = exp_non_positive(*pj - mi.0);
+            }
+            mi
+        }
+        None => {
+            let max = lanes(p, p, f32::NEG_INFINITY, |m, x, _| m.max(x), f32::max);
+            for pj in p.iter_mut() {
+                *pj = exp_non_positive(*pj - max);
+            }
+            (max, 1.0 / lanes(p, p, 0.0, |a, x, _| a + x, |a, b| a + b))
+        }
+    };
+    for pj in p.iter_mut() {
+        *pj *= inv;
+    }
+    (max, inv)
+}
+
+/// One head's forward: `out` (`[L, hd]`), and each row's max and 1/Σ.
 #[multiversion(targets(
     "x86_64+avx512f+avx512bw+avx512dq+avx512vl+avx2+fma",
     "x86_64+avx2+fma",
     "aarch64+neon"
 ))]
-fn attend_sample(q: &[f32], k: &[f32], v: &[f32], out: &mut [f32], dims: [usize; 4], scale: f32) {
-    let [l, s, d, num_head] = dims;
-    let hd = d / num_head;
-    let mut kt = vec![0f32; hd * s];
-    let mut vt = vec![0f32; hd * s];
-    let mut scores = vec![0f32; s];
-    for h in 0..num_head {
-        for j in 0..s {
-            for c in 0..hd {
-                kt[c * s + j] = k[j * d + h * hd + c];
-                vt[c * s + j] = v[j * d + h * hd + c];
-            }
+fn head_forward(
+    (qh, kt, vt): (&[f32], &[f32], &[f32]),
+    [l, s, hd]: [usize; 3],
+    (mask, row0): (DropMask, u64),
+    out: &mut [f32],
+    max: &mut [f32],
+    inv: &mut [f32],
+) {
+    let (mut p, mut keep) = (vec![0f32; s], vec![0f32; s]);
+    for i in 0..l {
+        (max[i], inv[i]) = probabilities(&qh[i * hd..(i + 1) * hd], kt, &mut p, None);
+        mask.row(row0 + i as u64, &mut keep);
+        for (pj, &kj) in p.iter_mut().zip(&keep) {
+            *pj *= kj;
         }
-        for i in 0..l {
-            let qi = &q[i * d + h * hd..i * d + (h + 1) * hd];
-            scores.fill(0.0);
-            for (c, &qc) in qi.iter().enumerate() {
-                let qc = qc * scale;
-                for (sc, &kv) in scores.iter_mut().zip(&kt[c * s..(c + 1) * s]) {
-                    *sc += qc * kv;
-                }
-            }
-            let max = lanes(&scores, &scores, f32::NEG_INFINITY, |m, x, _| m.max(x), f32::max);
-            for sc in scores.iter_mut() {
-                *sc = exp_non_positive(*sc - max);
-            }
-            let inv = 1.0 / lanes(&scores, &scores, 0.0, |a, x, _| a + x, |a, b| a + b);
-            let oi = &mut out[i * d + h * hd..i * d + (h + 1) * hd];
-            for (c, o) in oi.iter_mut().enumerate() {
-                let vc = &vt[c * s..(c + 1) * s];
-                *o = inv * lanes(&scores, vc, 0.0, |a, p, v| a + p * v, |a, b| a + b);
-            }
+        for (c, o) in out[i * hd..(i + 1) * hd].iter_mut().enumerate() {
+            *o = lanes(&p, &vt[c * s..(c + 1) * s], 0.0, |a, x, y| a + x * y, |a, b| a + b);
         }
     }
+}
+
+/// The forward on host slices: the output `[B, L, D]` and each row's max and 1/Σ
+/// (`[B, H, L]`).
+pub(super) fn forward_host(
+    (q, k, v): (&[f32], &[f32], &[f32]),
+    dims: Dims,
+    scale: f32,
+    mask: DropMask,
+) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
+    let Dims { b, l, s, d, h } = dims;
+    let hd = dims.hd();
+    let heads: Vec<(Vec<f32>, Vec<f32>, Vec<f32>)> = (0..b * h)
+        .into_par_iter()
+        .map(|bh| {
+            let (bi, hi) = (bh / h, bh % h);
+            let (qh, kt, vt) = head_inputs((q, k, v), dims, bi, hi, scale);
+            let (mut out, mut max, mut inv) = (vec![0f32; l * hd], vec![0f32; l], vec![0f32; l]);
+            let row0 = (bh * l) as u64;
+            head_forward((&qh, &kt, &vt), [l, s, hd], (mask, row0), &mut out, &mut max, &mut inv);
+            (out, max, inv)
+        })
+        .collect();
+    let mut out = vec![0f32; b * l * d];
+    let (mut max, mut inv) = (Vec::with_capacity(b * h * l), Vec::with_capacity(b * h * l));
+    for (bh, (oh, mh, ih)) in heads.into_iter().enumerate() {
+        let (bi, hi) = (bh / h, bh % h);
+        for i in 0..l {
+            out[(bi * l + i) * d + hi * hd..(bi * l + i) * d + (hi + 1) * hd]
+                .copy_from_slice(&oh[i * hd..(i + 1) * hd]);
+        }
+        max.extend(mh);
+        inv.extend(ih);
+    }
+    (out, max, inv)
 }

@@ -111,19 +111,18 @@ mod tests {
         scale: f64,
         mask: crate::dropout::DropMask,
     ) -> Tensor<3> {
-        let [b, l, d] = q.dims();
+        use reference::{merge_heads, split_heads};
+        let [b, l, _] = q.dims();
         let s = k.dims()[1];
-        let heads = |x: Tensor<3>, rows: usize| {
-            x.reshape([b, rows, num_head, d / num_head]).swap_dims(1, 2)
-        };
-        let (q, k, v) = (heads(q, l), heads(k, s), heads(v, s));
+        let (q, k, v) =
+            (split_heads(q, num_head), split_heads(k, num_head), split_heads(v, num_head));
         let mut keep = vec![0f32; b * num_head * l * s];
         for (row, out) in keep.chunks_exact_mut(s).enumerate() {
             mask.row(row as u64, out);
         }
         let keep = Tensor::<4>::from_data(TensorData::new(keep, [b, num_head, l, s]), &q.device());
         let p = burn::tensor::activation::softmax(q.matmul(k.swap_dims(2, 3)).mul_scalar(scale), 3);
-        (p * keep).matmul(v).swap_dims(1, 2).reshape([b, l, d])
+        merge_heads((p * keep).matmul(v))
     }
 
     #[cfg(feature = "flex")]
@@ -132,9 +131,7 @@ mod tests {
         let g_ours = (ours * w.clone()).sum().backward();
         let g_ref = (reference * w).sum().backward();
         for (x, name) in inputs.iter().zip(["q", "k", "v"]) {
-            let (a, b) = (x.grad(&g_ours).unwrap(), x.grad(&g_ref).unwrap());
-            let scale = b.clone().abs().max().into_scalar::<f32>();
-            let diff = (a - b).abs().max().into_scalar::<f32>() / scale;
+            let diff = crate::testing::rel_diff(x.grad(&g_ours).unwrap(), x.grad(&g_ref).unwrap());
             assert!(diff < GRAD_TOLERANCE, "d{name}: {diff}");
         }
     }

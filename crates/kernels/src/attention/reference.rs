@@ -7,13 +7,13 @@ use burn::tensor::module::attention as fused_attention;
 use burn::tensor::ops::AttentionModuleOptions;
 
 /// `[B, L, H·hd]` → `[B, H, L, hd]`.
-fn split_heads(x: Tensor<3>, num_head: usize) -> Tensor<4> {
+pub(crate) fn split_heads(x: Tensor<3>, num_head: usize) -> Tensor<4> {
     let [b, l, d] = x.dims();
     x.reshape([b, l, num_head, d / num_head]).swap_dims(1, 2)
 }
 
 /// `[B, H, L, hd]` → `[B, L, H·hd]`.
-fn merge_heads(x: Tensor<4>) -> Tensor<3> {
+pub(crate) fn merge_heads(x: Tensor<4>) -> Tensor<3> {
     let [b, h, l, hd] = x.dims();
     x.swap_dims(1, 2).reshape([b, l, h * hd])
 }

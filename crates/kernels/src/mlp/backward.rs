@@ -16,7 +16,7 @@ use multiversion::multiversion;
 use rayon::prelude::*;
 
 use super::host::erf;
-use super::train::{CHUNK_ROWS, MlpTape, gemm};
+use super::train::{CHUNK_ROWS, MlpTape, activation, gemm};
 use crate::dropout::DropMask;
 use crate::flex::{contiguous, flex_from_vec, host_f32};
 use crate::math::exp_non_positive;
@@ -131,24 +131,6 @@ fn chunk_backward(
     // dW1 += xᵀ dz, dx = dz W1ᵀ
     gemm([d, rows, hidden], x, (1, d), &g, (hidden, 1), 1.0, dw1);
     gemm([rows, hidden, d], &g, (hidden, 1), w1, (1, hidden), 0.0, dx);
-}
-
-/// `z ← z + b1` and `g = GELU(z) ⊙ M1` row by row (the mask drawn per token from `row0`).
-#[multiversion(targets(
-    "x86_64+avx512f+avx512bw+avx512dq+avx512vl+avx2+fma",
-    "x86_64+avx2+fma",
-    "aarch64+neon"
-))]
-fn activation(z: &mut [f32], g: &mut [f32], b1: &[f32], mask: DropMask, row0: usize) {
-    let hidden = b1.len();
-    let mut keep = vec![0f32; hidden];
-    for (r, (zr, gr)) in z.chunks_exact_mut(hidden).zip(g.chunks_exact_mut(hidden)).enumerate() {
-        mask.row((row0 + r) as u64, &mut keep);
-        for (((zv, gv), &b), &k) in zr.iter_mut().zip(gr.iter_mut()).zip(b1).zip(&keep) {
-            *zv += b;
-            *gv = super::host::gelu(*zv) * k;
-        }
-    }
 }
 
 /// `dg ← dg ⊙ M1 ⊙ GELU'(z)` with `GELU'(z) = Φ(z) + z·φ(z)`, and `db1 += Σ_rows dg`.

@@ -57,6 +57,13 @@ mod tests {
         (LinearConfig::new(d, hidden).init(device), LinearConfig::new(hidden, d).init(device))
     }
 
+    /// The linears' `(weight, bias)`, as the masked kernel takes them.
+    #[cfg(feature = "flex")]
+    fn params(fc1: &Linear, fc2: &Linear) -> [(Tensor<2>, Tensor<1>); 2] {
+        let pair = |f: &Linear| (f.weight.val(), f.bias.as_ref().expect("bias").val());
+        [pair(fc1), pair(fc2)]
+    }
+
     /// The gradients of x and of every parameter agree between two outputs of the same layers.
     #[cfg(feature = "flex")]
     fn grads_agree(ours: Tensor<3>, reference: Tensor<3>, x: &Tensor<3>, fc: [&Linear; 2]) {
@@ -101,11 +108,7 @@ mod tests {
         let x =
             Tensor::<3>::random([b, l, d], Distribution::Normal(0.0, 2.0), &device).require_grad();
         let masks = [DropMask::new(0.3, 21), DropMask::new(0.3, 21).next()];
-        let linears = [
-            (fc1.weight.val(), fc1.bias.as_ref().unwrap().val()),
-            (fc2.weight.val(), fc2.bias.as_ref().unwrap().val()),
-        ];
-        let ours = train::mlp_gelu_train_masked(&x, linears, masks);
+        let ours = train::mlp_gelu_train_masked(&x, params(&fc1, &fc2), masks);
         // the composition with the same multipliers, token by token
         let keep = |mask: DropMask, width: usize| {
             let mut v = vec![0f32; b * l * width];
@@ -125,16 +128,13 @@ mod tests {
     fn training_kernel_is_deterministic_whatever_the_scheduling() {
         use crate::dropout::DropMask;
         let device = Device::flex().autodiff();
-        let [b, l, d, hidden] = [4, 300, 8, 24];
+        // 2400 tokens: 19 chunks, two to a group, so groups sum more than one chunk each
+        let [b, l, d, hidden] = [4, 600, 8, 24];
         let (fc1, fc2) = layers(&device, [d, hidden]);
         let x = Tensor::<3>::random([b, l, d], Distribution::Default, &device).require_grad();
         let masks = [DropMask::new(0.2, 5), DropMask::new(0.2, 5).next()];
         let run = || {
-            let linears = [
-                (fc1.weight.val(), fc1.bias.as_ref().unwrap().val()),
-                (fc2.weight.val(), fc2.bias.as_ref().unwrap().val()),
-            ];
-            let y = train::mlp_gelu_train_masked(&x, linears, masks);
+            let y = train::mlp_gelu_train_masked(&x, params(&fc1, &fc2), masks);
             let g = y.clone().sum().backward();
             (y, fc1.weight.val().grad(&g).unwrap())
         };

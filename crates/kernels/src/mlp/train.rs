@@ -57,20 +57,22 @@ pub(super) fn gemm(
     c.gemm(1.0, &a, &b, beta);
 }
 
-/// `h ← GELU(h + b1) ⊙ keep` for one chunk's `[rows, hidden]` pre-activations, rows from
-/// token `row0`; the mask is drawn per token.
+/// `z ← z + b1` and `g = GELU(z) ⊙ M1` row by row for one chunk's `[rows, hidden]`
+/// pre-activations (the mask drawn per token from `row0`); the forward and the backward's
+/// recomputation both run it, so the two agree bit for bit.
 #[multiversion(targets(
     "x86_64+avx512f+avx512bw+avx512dq+avx512vl+avx2+fma",
     "x86_64+avx2+fma",
     "aarch64+neon"
 ))]
-pub(super) fn gelu_dropout(h: &mut [f32], b1: &[f32], mask: DropMask, row0: usize) {
+pub(super) fn activation(z: &mut [f32], g: &mut [f32], b1: &[f32], mask: DropMask, row0: usize) {
     let hidden = b1.len();
     let mut keep = vec![0f32; hidden];
-    for (r, row) in h.chunks_exact_mut(hidden).enumerate() {
+    for (r, (zr, gr)) in z.chunks_exact_mut(hidden).zip(g.chunks_exact_mut(hidden)).enumerate() {
         mask.row((row0 + r) as u64, &mut keep);
-        for ((v, &b), &k) in row.iter_mut().zip(b1).zip(&keep) {
-            *v = gelu(*v + b) * k;
+        for (((zv, gv), &b), &k) in zr.iter_mut().zip(gr.iter_mut()).zip(b1).zip(&keep) {
+            *zv += b;
+            *gv = gelu(*zv) * k;
         }
     }
 }
@@ -87,10 +89,10 @@ pub(super) fn forward_host(
         let rows = y.len() / d;
         let row0 = chunk * CHUNK_ROWS;
         let x = &x[row0 * d..(row0 + rows) * d];
-        let mut h = vec![0f32; rows * hidden];
-        gemm([rows, d, hidden], x, (d, 1), w1, (hidden, 1), 0.0, &mut h);
-        gelu_dropout(&mut h, b1, mask_h, row0);
-        gemm([rows, hidden, d], &h, (hidden, 1), w2, (d, 1), 0.0, y);
+        let (mut z, mut g) = (vec![0f32; rows * hidden], vec![0f32; rows * hidden]);
+        gemm([rows, d, hidden], x, (d, 1), w1, (hidden, 1), 0.0, &mut z);
+        activation(&mut z, &mut g, b1, mask_h, row0);
+        gemm([rows, hidden, d], &g, (hidden, 1), w2, (d, 1), 0.0, y);
         let mut keep = vec![0f32; d];
         for (r, yr) in y.chunks_exact_mut(d).enumerate() {
             mask_y.row((row0 + r) as u64, &mut keep);

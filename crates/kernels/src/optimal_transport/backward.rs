@@ -18,7 +18,8 @@ use burn_dispatch::backends::autodiff::ops::{Backward, Ops};
 use multiversion::multiversion;
 use rayon::prelude::*;
 
-use super::train::{SinkhornTape, dot};
+use super::host::{dot, marginals};
+use super::train::SinkhornTape;
 use crate::flex::{contiguous, flex_from_vec, host_f32};
 
 /// The autodiff op of [`super::train::log_optimal_transport_train`] (parents: the scores and
@@ -36,7 +37,7 @@ impl Backward<Flex, 2> for LogOtBackward {
         let tape = ops.state;
         let [bsz, m, n, iters] = tape.dims;
         let (m1, n1) = (m + 1, n + 1);
-        let marginals = tape.marginals();
+        let marginals = marginals(m, n);
         let mut dscores = vec![0f32; bsz * m * n];
         // per item, then summed in item order (rayon's sum would depend on the scheduling)
         let dalpha: Vec<f64> = dscores

@@ -2,12 +2,15 @@
 //! 200 tensor log-sum-exps at the coarse and fine sizes).
 
 use burn::prelude::*;
+use multiversion::multiversion;
+use rayon::prelude::*;
 
 /// The host (f64, exp-domain) version of [`super::log_optimal_transport`]: the same alternating
-/// row/column scaling with `a = e^u`, `b = e^v` on `K = exp(C − max C)`, and the output formed
-/// from C as `C + u + v − norm` (so −1e6-masked entries stay ≈ −1e6 as in the log-domain
-/// code). Returns `None` if a scaling under/overflows (scores spanning more than ~700), in
-/// which case the caller uses the log-domain tensor version. No gradient.
+/// row/column scaling with `a = e^u`, `b = e^v` on `K = exp(C − max C)` ([`forward_item`]),
+/// and the output formed from C as `C + u + v − norm` (so −1e6-masked entries stay ≈ −1e6 as
+/// in the log-domain code). Returns `None` if a scaling leaves `[1e-150, 1e150]` (scores
+/// spanning more than ~300), in which case the caller uses the log-domain tensor version. No
+/// gradient.
 ///
 /// # Shapes
 /// - `scores`: `[B, m, n]`, `alpha`: `[1]`
@@ -17,55 +20,105 @@ pub fn log_optimal_transport_host(
     alpha: Tensor<1>,
     iters: usize,
 ) -> Option<Tensor<3>> {
-    use rayon::prelude::*;
     let [b, m, n] = scores.dims();
+    if iters == 0 {
+        // no iteration: nothing for the scalings to do; the tensor version handles it
+        return None;
+    }
     let device = scores.device();
     let alpha = f64::from(alpha.into_data().convert::<f32>().try_to_vec::<f32>().ok()?[0]);
     let s = scores.into_data().convert::<f32>().try_to_vec::<f32>().ok()?;
     let (m1, n1) = (m + 1, n + 1);
-    let total = (m + n) as f64;
-    let (mu_real, mu_bin) = (1.0 / total, n as f64 / total);
-    let (nu_real, nu_bin) = (1.0 / total, m as f64 / total);
     let mut out = vec![0f32; b * m1 * n1];
     let ok = out.par_chunks_mut(m1 * n1).enumerate().map(|(item, out)| {
         let src = &s[item * m * n..(item + 1) * m * n];
-        let c = |i: usize, j: usize| if i < m && j < n { f64::from(src[i * n + j]) } else { alpha };
-        let shift = src.iter().map(|&v| f64::from(v)).fold(alpha, f64::max);
-        let k: Vec<f64> = (0..m1 * n1).map(|r| (c(r / n1, r % n1) - shift).exp()).collect();
-        let mut a = vec![1.0f64; m1];
-        let mut bb = vec![1.0f64; n1];
-        for _ in 0..iters {
-            for i in 0..m1 {
-                let row = &k[i * n1..(i + 1) * n1];
-                let kb: f64 = row.iter().zip(&bb).map(|(x, y)| x * y).sum();
-                a[i] = if i < m { mu_real } else { mu_bin } / kb;
-            }
-            let mut kta = vec![0f64; n1];
-            for i in 0..m1 {
-                let row = &k[i * n1..(i + 1) * n1];
-                for (acc, x) in kta.iter_mut().zip(row) {
-                    *acc += x * a[i];
-                }
-            }
-            for j in 0..n1 {
-                bb[j] = if j < n { nu_real } else { nu_bin } / kta[j];
-            }
-        }
-        if !a.iter().chain(&bb).all(|v| v.is_finite() && *v > 0.0) {
-            return false;
-        }
-        let (la, lb): (Vec<f64>, Vec<f64>) =
-            (a.iter().map(|v| v.ln()).collect(), bb.iter().map(|v| v.ln()).collect());
-        let log_total = total.ln();
-        for i in 0..m1 {
-            for j in 0..n1 {
-                out[i * n1 + j] = (c(i, j) - shift + la[i] + lb[j] + log_total) as f32;
-            }
-        }
-        true
+        // the scalings of every iteration: what the training kernel keeps for its backward
+        let (mut k, mut a, mut bb) =
+            (vec![0f64; m1 * n1], vec![0f64; iters * m1], vec![0f64; (iters + 1) * n1]);
+        forward_item(src, alpha, [m, n, iters], &mut k, &mut a, &mut bb, out)
     });
     if !ok.all(|x| x) {
         return None;
     }
     Some(Tensor::from_data(TensorData::new(out, [b, m1, n1]), &device))
+}
+
+/// Scalings outside `[1/LIMIT, LIMIT]` fall back to the reference: the backward multiplies a
+/// row scaling by a column one before the kernel entry that would make the product small, so
+/// both must stay far from f64's range (1e308). Scores spanning less than ~300 stay inside.
+const SCALING_LIMIT: f64 = 1e150;
+
+/// The marginals `(μ, ν)` of the real rows and columns and of the dustbins.
+pub(super) fn marginals(m: usize, n: usize) -> ([f64; 2], [f64; 2]) {
+    let total = (m + n) as f64;
+    ([1.0 / total, n as f64 / total], [1.0 / total, m as f64 / total])
+}
+
+/// `Σ x_i y_i` in four independent lanes (so it vectorises).
+#[inline(always)]
+pub(super) fn dot(x: &[f64], y: &[f64]) -> f64 {
+    let mut acc = [0f64; 4];
+    let (cx, cy) = (x.chunks_exact(4), y.chunks_exact(4));
+    let tail: f64 = cx.remainder().iter().zip(cy.remainder()).map(|(a, b)| a * b).sum();
+    for (a, b) in cx.zip(cy) {
+        for l in 0..4 {
+            acc[l] += a[l] * b[l];
+        }
+    }
+    (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
+}
+
+/// One item's forward: fills `k`, `a` (`[T, m+1]`), `b` (`[T+1, n+1]`) and `out`
+/// (`C − s + ln a^T + ln b^T + ln(m+n)`, the reference's `log((m+n)·P)`); false when a
+/// scaling leaves `[1/LIMIT, LIMIT]` or is not finite.
+#[multiversion(targets("x86_64+avx512f+avx2+fma", "x86_64+avx2+fma", "aarch64+neon"))]
+pub(super) fn forward_item(
+    src: &[f32],
+    alpha: f64,
+    [m, n, iters]: [usize; 3],
+    k: &mut [f64],
+    a: &mut [f64],
+    b: &mut [f64],
+    out: &mut [f32],
+) -> bool {
+    let (m1, n1) = (m + 1, n + 1);
+    let ([mu, mu_bin], [nu, nu_bin]) = marginals(m, n);
+    let c = |i: usize, j: usize| if i < m && j < n { f64::from(src[i * n + j]) } else { alpha };
+    // NaN is skipped by max and then poisons its scalings, which sends the call to the
+    // reference (which propagates it)
+    let shift = src.iter().map(|&v| f64::from(v)).fold(alpha, f64::max);
+    for (r, kv) in k.iter_mut().enumerate() {
+        *kv = (c(r / n1, r % n1) - shift).exp();
+    }
+    b[..n1].fill(1.0);
+    let mut kta = vec![0f64; n1];
+    for t in 0..iters {
+        let (a_t, b_prev) = (&mut a[t * m1..(t + 1) * m1], &b[t * n1..(t + 1) * n1]);
+        for (i, ai) in a_t.iter_mut().enumerate() {
+            *ai = if i < m { mu } else { mu_bin } / dot(&k[i * n1..(i + 1) * n1], b_prev);
+        }
+        kta.fill(0.0);
+        for (i, &ai) in a_t.iter().enumerate() {
+            for (acc, &kv) in kta.iter_mut().zip(&k[i * n1..(i + 1) * n1]) {
+                *acc += kv * ai;
+            }
+        }
+        let b_t = &mut b[(t + 1) * n1..(t + 2) * n1];
+        for (j, (bj, &s)) in b_t.iter_mut().zip(&kta).enumerate() {
+            *bj = if j < n { nu } else { nu_bin } / s;
+        }
+    }
+    let inside = |v: &f64| v.is_finite() && *v > 1.0 / SCALING_LIMIT && *v < SCALING_LIMIT;
+    if !a.iter().chain(b.iter()).all(inside) {
+        return false;
+    }
+    let log_total = ((m + n) as f64).ln();
+    let la: Vec<f64> = a[(iters - 1) * m1..].iter().map(|v| v.ln()).collect();
+    let lb: Vec<f64> = b[iters * n1..].iter().map(|v| v.ln()).collect();
+    for i in 0..m1 {
+        for j in 0..n1 {
+            out[i * n1 + j] = (c(i, j) - shift + la[i] + lb[j] + log_total) as f32;
+        }
+    }
+    true
 }
