@@ -181,7 +181,9 @@ impl Default for OptimizerConfig {
     }
 }
 
-/// StepLR: `lr · gamma^⌊epoch / step_epochs⌋`, stepped once per epoch (torch `StepLR`).
+/// StepLR: `lr · gamma^⌊epoch / step_epochs⌋`, stepped once per epoch (torch `StepLR`), and
+/// optionally a final annealing phase: from `anneal_from_epoch` on, the rate is also multiplied
+/// by `anneal_factor` (a short run ends at a rate where checkpoints still differ a lot).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StepLrConfig {
@@ -191,12 +193,33 @@ pub struct StepLrConfig {
     pub gamma: f64,
     /// Epochs between decays.
     pub step_epochs: usize,
+    /// First epoch (0-based) of the annealing phase; none by default (the reference).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub anneal_from_epoch: Option<usize>,
+    /// The annealing phase's extra factor, in (0, 1].
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub anneal_factor: f64,
+}
+
+fn one() -> f64 {
+    1.0
+}
+
+fn is_one(x: &f64) -> bool {
+    *x == 1.0
 }
 
 impl StepLrConfig {
+    /// StepLR without annealing.
+    pub fn step(lr: f64, gamma: f64, step_epochs: usize) -> Self {
+        Self { lr, gamma, step_epochs, anneal_from_epoch: None, anneal_factor: 1.0 }
+    }
+
     /// The learning rate of `epoch` (0-based).
     pub fn lr_at(&self, epoch: usize) -> f64 {
-        self.lr * self.gamma.powi((epoch / self.step_epochs.max(1)) as i32)
+        let annealed = self.anneal_from_epoch.is_some_and(|from| epoch >= from);
+        let factor = if annealed { self.anneal_factor } else { 1.0 };
+        self.lr * self.gamma.powi((epoch / self.step_epochs.max(1)) as i32) * factor
     }
 }
 
@@ -212,10 +235,7 @@ pub struct ScheduleSection {
 
 impl Default for ScheduleSection {
     fn default() -> Self {
-        Self {
-            coarse: StepLrConfig { lr: 1e-3, gamma: 0.8, step_epochs: 6 },
-            fine: StepLrConfig { lr: 5e-4, gamma: 0.6, step_epochs: 1 },
-        }
+        Self { coarse: StepLrConfig::step(1e-3, 0.8, 6), fine: StepLrConfig::step(5e-4, 0.6, 1) }
     }
 }
 
@@ -563,6 +583,9 @@ impl ExperimentConfig {
             if !(s.lr > 0.0 && s.gamma > 0.0) || s.step_epochs == 0 {
                 return Err(format!("{name}: lr and gamma must be > 0 and step_epochs ≥ 1"));
             }
+            if !(s.anneal_factor > 0.0 && s.anneal_factor <= 1.0) {
+                return Err(format!("{name}: anneal_factor must be in (0, 1]"));
+            }
         }
         let o = &self.optimizer;
         if !(0.0..1.0).contains(&o.beta1) || !(0.0..1.0).contains(&o.beta2) || !(o.epsilon > 0.0) {
@@ -587,12 +610,34 @@ mod tests {
         assert_eq!((c.optimizer.beta1, c.optimizer.beta2), (0.9, 0.99));
         assert_eq!(c.optimizer.weight_decay, 1e-6);
         assert_eq!(c.optimizer.grad_clip_value, Some(1.0));
-        assert_eq!(c.schedule.coarse, StepLrConfig { lr: 1e-3, gamma: 0.8, step_epochs: 6 });
+        assert_eq!(c.schedule.coarse, StepLrConfig::step(1e-3, 0.8, 6));
         assert_eq!((c.train.coarse.epochs, c.train.coarse.batch_size), (60, 8));
         assert_eq!((c.train.fine.epochs, c.train.fine.batch_size), (5, 3));
         assert_eq!(c.train.seed, 2023);
         assert!((c.schedule.coarse.lr_at(6) - 8e-4).abs() < 1e-12);
         assert_eq!(c.schedule.coarse.lr_at(5), 1e-3);
+    }
+
+    #[test]
+    fn annealing_multiplies_the_step_schedule_from_its_epoch_on() {
+        let text = format!(
+            "{MINIMAL}[schedule.coarse]\nlr = 1e-3\ngamma = 0.5\nstep_epochs = 2\n\
+             anneal_from_epoch = 3\nanneal_factor = 0.1\n"
+        );
+        let s = ExperimentConfig::from_toml(&text).unwrap().schedule.coarse;
+        let rates: Vec<f64> = (0..5).map(|e| s.lr_at(e)).collect();
+        let expected = [1e-3, 1e-3, 5e-4, 5e-5, 2.5e-5];
+        for (r, e) in rates.iter().zip(expected) {
+            assert!((r - e).abs() < 1e-15, "{rates:?}");
+        }
+        // the default schedule has no annealing phase
+        assert_eq!(
+            ExperimentConfig::from_toml(MINIMAL).unwrap().schedule.fine.anneal_from_epoch,
+            None
+        );
+        let bad = text.replace("anneal_factor = 0.1", "anneal_factor = 1.5");
+        let e = ExperimentConfig::from_toml(&bad).unwrap_err();
+        assert!(e.contains("schedule.coarse") && e.contains("anneal_factor"), "{e}");
     }
 
     /// Fuzz finding (`cfi2p-fuzz --target experiment-toml --replay 0xabad30ac50becb84`, in
