@@ -242,8 +242,34 @@ fn register_reads_an_image_and_a_cloud_from_files() {
         - r[0][1] * (r[1][0] * r[2][2] - r[1][2] * r[2][0])
         + r[0][2] * (r[1][0] * r[2][1] - r[1][1] * r[2][0]);
     assert!((det - 1.0).abs() < 1e-6, "not a rotation: det {det}");
-    let overlay = image::open(reg_dir.join("overlay.png")).unwrap();
+    let overlay = image::open(reg_dir.join("overlay.png")).unwrap().to_rgb8();
     assert_eq!((overlay.width(), overlay.height()), (2 * 256, 64));
+    // the points-only overlay is the same drawing on black: where it is not black it equals
+    // the overlay (a drawn dot), and none of the image's pixels are in it
+    let points = image::open(reg_dir.join("overlay-points.png")).unwrap().to_rgb8();
+    assert_eq!(points.dimensions(), overlay.dimensions());
+    let black = image::Rgb([0u8, 0, 0]);
+    let drawn = points.pixels().filter(|&&p| p != black).count();
+    let area = (points.width() * points.height()) as usize;
+    assert!(drawn > 0 && drawn < area / 2, "{drawn} drawn pixels of {area}");
+    for (p, o) in points.pixels().zip(overlay.pixels()) {
+        assert!(*p == black || p == o, "{p:?} vs {o:?}");
+    }
+    // every pixel drawn there is a drawing's colour: on the left a depth colour (red 255·(1 − t),
+    // blue 255·t, each truncated), on the right a correspondence's green, red or yellow
+    let marks = [[0u8, 220, 0], [230, 0, 0], [255, 220, 0]];
+    let mut per_half = [0usize; 2];
+    for (x, _, p) in points.enumerate_pixels().filter(|&(_, _, &p)| p != black) {
+        let right = x >= points.width() / 2;
+        per_half[right as usize] += 1;
+        let ok = if right {
+            marks.contains(&p.0)
+        } else {
+            (254..=255).contains(&(p.0[0] as u16 + p.0[2] as u16))
+        };
+        assert!(ok, "({x}) {p:?} is not a drawn colour");
+    }
+    assert!(per_half.iter().all(|&n| n > 0), "{per_half:?}");
     assert!(reg_dir.join("pose.json").is_file());
     // the same cloud in other axes with the mounting ∘ axis swap as the prior: the network
     // sees the same numbers (a signed permutation is exact), so the pose is the first one

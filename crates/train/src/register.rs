@@ -82,7 +82,7 @@ pub fn read_cloud(path: &Path) -> Result<Vec<[f32; 3]>> {
 }
 
 /// Registers `image` (full resolution, intrinsics `fx, fy, cx, cy` in its pixels) against
-/// `cloud`; writes `pose.json` and `overlay.png` into `out_dir`.
+/// `cloud`; writes `pose.json`, [`OVERLAY`] and [`OVERLAY_POINTS`] into `out_dir`.
 ///
 /// `prior` is a rough cloud → camera pose (a nominal mounting, the last frame's pose): the
 /// network is trained on clouds in camera axes (y down, z forward) up to a perturbation about
@@ -179,30 +179,49 @@ pub fn register(
     let json = serde_json::to_vec_pretty(&result).expect("result serialises");
     crate::checkpoint::write_atomic(&out_dir.join("pose.json"), &json)?;
     let gt_refinement = gt.map(|g| g * prior.inverse());
-    let overlay_path = out_dir.join("overlay.png");
-    overlay(&sample, &refinement, gt_refinement.as_ref(), &ex.pts3d, &ex.pts2d, &overlay_path)?;
+    let drawn = (&sample, &refinement, gt_refinement.as_ref(), &ex.pts3d[..], &ex.pts2d[..]);
+    overlay(drawn, Background::Image, &out_dir.join(OVERLAY))?;
+    overlay(drawn, Background::Black, &out_dir.join(OVERLAY_POINTS))?;
     Ok(result)
 }
 
+/// The overlay on the camera image.
+pub const OVERLAY: &str = "overlay.png";
+
+/// The same drawing on black: it holds none of the image's pixels, so it can be shown where
+/// the dataset's licence keeps its files out (the README's KITTI picture).
+pub const OVERLAY_POINTS: &str = "overlay-points.png";
+
+#[derive(Clone, Copy)]
+enum Background {
+    Image,
+    Black,
+}
+
+/// The sample, the estimated and GT poses, and the correspondences (3-D, predicted pixel).
+type Drawn<'a> = (
+    &'a cfi2p_data::Sample,
+    &'a Rigid3<Camera, Camera>,
+    Option<&'a Rigid3<Camera, Camera>>,
+    &'a [[f32; 3]],
+    &'a [[f32; 2]],
+);
+
 /// `pose` and `gt` map the network's cloud (the prior's camera frame) into the camera.
-fn overlay(
-    sample: &cfi2p_data::Sample,
-    pose: &Rigid3<Camera, Camera>,
-    gt: Option<&Rigid3<Camera, Camera>>,
-    pts3d: &[[f32; 3]],
-    pts2d: &[[f32; 2]],
-    path: &Path,
-) -> Result<()> {
+fn overlay(drawn: Drawn, background: Background, path: &Path) -> Result<()> {
+    let (sample, pose, gt, pts3d, pts2d) = drawn;
     let (w, h) = (sample.img_width, sample.img_height);
     let scale = w as f32 / sample.grid_width as f32; // 1/4-scale grid → network image
     let mut img = image::RgbImage::new(2 * w as u32, h as u32);
-    for y in 0..h {
-        for x in 0..w {
-            let px: [u8; 3] = std::array::from_fn(|c| {
-                (sample.img[(c * h + y) * w + x] * 255.0).clamp(0.0, 255.0) as u8
-            });
-            img.put_pixel(x as u32, y as u32, image::Rgb(px));
-            img.put_pixel((x + w) as u32, y as u32, image::Rgb(px));
+    if let Background::Image = background {
+        for y in 0..h {
+            for x in 0..w {
+                let px: [u8; 3] = std::array::from_fn(|c| {
+                    (sample.img[(c * h + y) * w + x] * 255.0).clamp(0.0, 255.0) as u8
+                });
+                img.put_pixel(x as u32, y as u32, image::Rgb(px));
+                img.put_pixel((x + w) as u32, y as u32, image::Rgb(px));
+            }
         }
     }
     let mut dot = |x: f32, y: f32, off: usize, color: [u8; 3], r: i64| {

@@ -77,6 +77,6 @@ fn run() -> anyhow::Result<()> {
     let (image, cloud) = (&args.image, &args.cloud);
     let r = register(&config, &model, image, cloud, args.intrinsics, prior, gt, &args.out)?;
     println!("{}", serde_json::to_string_pretty(&r)?);
-    println!("wrote {}/pose.json and overlay.png", args.out.display());
+    println!("wrote {}/pose.json, overlay.png and overlay-points.png", args.out.display());
     Ok(())
 }
