@@ -24,10 +24,16 @@ impl DropMask {
         Self { seed, threshold, inv_keep: (1.0 / (1.0 - prob)) as f32 }
     }
 
+    /// Whether every multiplier is 1 (probability 0: inference, or dropout off).
+    #[inline(always)]
+    pub(crate) fn keeps_all(&self) -> bool {
+        self.threshold == 0
+    }
+
     /// The multipliers of row `row` (`out.len()` entries).
     #[inline(always)]
     pub(crate) fn row(&self, row: u64, out: &mut [f32]) {
-        if self.threshold == 0 {
+        if self.keeps_all() {
             out.fill(1.0);
             return;
         }

@@ -138,9 +138,12 @@ fn head_forward(
     let (mut p, mut keep) = (vec![0f32; s], vec![0f32; s]);
     for i in 0..l {
         (max[i], inv[i]) = probabilities(&qh[i * hd..(i + 1) * hd], kt, &mut p, None);
-        mask.row(row0 + i as u64, &mut keep);
-        for (pj, &kj) in p.iter_mut().zip(&keep) {
-            *pj *= kj;
+        // inference passes a mask that keeps everything: no row of ones to draw and multiply
+        if !mask.keeps_all() {
+            mask.row(row0 + i as u64, &mut keep);
+            for (pj, &kj) in p.iter_mut().zip(&keep) {
+                *pj *= kj;
+            }
         }
         for (c, o) in out[i * hd..(i + 1) * hd].iter_mut().enumerate() {
             *o = lanes(&p, &vt[c * s..(c + 1) * s], 0.0, |a, x, y| a + x * y, |a, b| a + b);
