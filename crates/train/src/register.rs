@@ -179,9 +179,18 @@ pub fn register(
     let json = serde_json::to_vec_pretty(&result).expect("result serialises");
     crate::checkpoint::write_atomic(&out_dir.join("pose.json"), &json)?;
     let gt_refinement = gt.map(|g| g * prior.inverse());
-    let drawn = (&sample, &refinement, gt_refinement.as_ref(), &ex.pts3d[..], &ex.pts2d[..]);
-    overlay(drawn, Background::Image, &out_dir.join(OVERLAY))?;
-    overlay(drawn, Background::Black, &out_dir.join(OVERLAY_POINTS))?;
+    for (background, name) in [(Background::Image, OVERLAY), (Background::Black, OVERLAY_POINTS)] {
+        let path = out_dir.join(name);
+        overlay(
+            &sample,
+            &refinement,
+            gt_refinement.as_ref(),
+            &ex.pts3d,
+            &ex.pts2d,
+            background,
+            &path,
+        )?;
+    }
     Ok(result)
 }
 
@@ -198,18 +207,16 @@ enum Background {
     Black,
 }
 
-/// The sample, the estimated and GT poses, and the correspondences (3-D, predicted pixel).
-type Drawn<'a> = (
-    &'a cfi2p_data::Sample,
-    &'a Rigid3<Camera, Camera>,
-    Option<&'a Rigid3<Camera, Camera>>,
-    &'a [[f32; 3]],
-    &'a [[f32; 2]],
-);
-
 /// `pose` and `gt` map the network's cloud (the prior's camera frame) into the camera.
-fn overlay(drawn: Drawn, background: Background, path: &Path) -> Result<()> {
-    let (sample, pose, gt, pts3d, pts2d) = drawn;
+fn overlay(
+    sample: &cfi2p_data::Sample,
+    pose: &Rigid3<Camera, Camera>,
+    gt: Option<&Rigid3<Camera, Camera>>,
+    pts3d: &[[f32; 3]],
+    pts2d: &[[f32; 2]],
+    background: Background,
+    path: &Path,
+) -> Result<()> {
     let (w, h) = (sample.img_width, sample.img_height);
     let scale = w as f32 / sample.grid_width as f32; // 1/4-scale grid → network image
     let mut img = image::RgbImage::new(2 * w as u32, h as u32);
