@@ -386,10 +386,11 @@ fn evaluation_writes_the_tables_and_the_baselines() {
 fn refinement_reports_the_composed_pose_and_keeps_the_first_matches() {
     let _turn = one_at_a_time();
     let TrainedRun { config, out, run, .. } = trained_run();
-    let eval_with = |passes: usize, select: RefineSelect, dir: &str| {
+    let eval_filtered = |passes: usize, select: RefineSelect, margin: Option<f64>, dir: &str| {
         let mut config = config.clone();
         config.evaluation.refine_passes = passes;
         config.evaluation.refine_select = select;
+        config.evaluation.refine_view_margin_px = margin;
         let options = EvalOptions {
             checkpoint: Some(run.clone()),
             out_dir: out.join(dir),
@@ -401,9 +402,18 @@ fn refinement_reports_the_composed_pose_and_keeps_the_first_matches() {
         };
         evaluate(&config, &options).unwrap().1
     };
+    let eval_with = |passes, select, dir: &str| eval_filtered(passes, select, None, dir);
     let once = eval_with(0, RefineSelect::Consensus, "eval-once");
     let refined = eval_with(2, RefineSelect::Consensus, "eval-refined");
     let last = eval_with(2, RefineSelect::Last, "eval-last");
+    // the view filter acts in the refinement passes only: the first pass is untouched
+    let filtered = eval_filtered(2, RefineSelect::Consensus, Some(0.0), "eval-filtered");
+    for (a, f) in once.iter().zip(&filtered) {
+        assert_eq!(a.inlier_ratios, f.inlier_ratios);
+        let (ma, mf) = (a.matches.as_ref().unwrap(), f.matches.as_ref().unwrap());
+        assert_eq!((&ma.pts2d, &ma.pose), (&mf.pts2d, &mf.pose));
+        assert!(f.refine_pass <= 2, "{f:?}");
+    }
     for ((a, b), c) in once.iter().zip(&refined).zip(&last) {
         assert_eq!(a.refine_pass, 0);
         // consensus may keep any of the three poses; the first is kept as it was

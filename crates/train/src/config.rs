@@ -379,6 +379,11 @@ pub struct EvaluationConfig {
     pub refine_passes: usize,
     /// Which of the poses (the first and each pass's) refinement returns.
     pub refine_select: RefineSelect,
+    /// In each refinement pass, drop the matches whose point, under the pose being refined,
+    /// lies behind the camera or projects more than this many pixels (1/4 scale) outside the
+    /// grid: the network places points it cannot see at the picture's edge, and after the
+    /// first pose it is known which those are. `None` (the default) keeps every match.
+    pub refine_view_margin_px: Option<f64>,
 }
 
 /// `[evaluation] refine_select`: the pose test-time refinement returns.
@@ -408,6 +413,7 @@ impl Default for EvaluationConfig {
             thresholds: MetricThresholds::default(),
             refine_passes: 0,
             refine_select: RefineSelect::default(),
+            refine_view_margin_px: None,
         }
     }
 }
@@ -538,6 +544,13 @@ impl ExperimentConfig {
             .ransac()
             .validate()
             .map_err(|e| format!("evaluation.ransac_threshold_px: {e}"))?;
+        if let Some(m) = self.evaluation.refine_view_margin_px
+            && !(m.is_finite() && m >= 0.0)
+        {
+            return Err(format!(
+                "evaluation.refine_view_margin_px = {m} (a finite number of pixels, at least 0)"
+            ));
+        }
         if self.evaluation.refine_passes > MAX_REFINE_PASSES {
             return Err(format!(
                 "evaluation.refine_passes = {} (at most {MAX_REFINE_PASSES})",
@@ -780,6 +793,14 @@ mod tests {
         let text = format!("{MINIMAL}[evaluation]\nrefine_select = \"last\"\n");
         let c = ExperimentConfig::from_toml(&text).unwrap();
         assert_eq!(c.evaluation.refine_select, RefineSelect::Last);
+        let text = format!("{MINIMAL}[evaluation]\nrefine_view_margin_px = 1.5\n");
+        let c = ExperimentConfig::from_toml(&text).unwrap();
+        assert_eq!(c.evaluation.refine_view_margin_px, Some(1.5));
+        for bad in ["-1.0", "nan"] {
+            let text = format!("{MINIMAL}[evaluation]\nrefine_view_margin_px = {bad}\n");
+            let e = ExperimentConfig::from_toml(&text).unwrap_err().to_string();
+            assert!(e.contains("refine_view_margin_px"), "{e}");
+        }
         let text = format!("{MINIMAL}[evaluation]\nrefine_select = \"best\"\n");
         let e = ExperimentConfig::from_toml(&text).unwrap_err();
         assert!(e.contains("best") && e.contains("consensus"), "{e}");

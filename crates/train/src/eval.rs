@@ -240,13 +240,20 @@ pub(crate) fn refine<A>(
         let batch = batcher(config)?.try_batch(vec![sample.with_cloud_moved(&moved)], device)?;
         let (_, ex) = model.correspondences(batch.input, config.evaluation.count_rule, seed);
         let t_pnp = Instant::now();
-        if let Ok(sol) = solve_pnp_ransac_f32(&ex.pts3d, &ex.pts2d, &sample.intrinsics, ransac) {
+        let (pts3d, pts2d) = match config.evaluation.refine_view_margin_px {
+            Some(margin) => {
+                let grid = [sample.grid_width, sample.grid_height];
+                in_view(&ex.pts3d, &ex.pts2d, &sample.intrinsics, grid, margin)
+            }
+            None => (ex.pts3d, ex.pts2d),
+        };
+        if let Ok(sol) = solve_pnp_ransac_f32(&pts3d, &pts2d, &sample.intrinsics, ransac) {
             current = Rigid3::<A, Camera>::from_isometry(sol.pose) * moved.reframe::<A, A>();
         }
         refined.pnp_ms += t_pnp.elapsed().as_secs_f64() * 1e3;
         refined.network_ms += (t_pnp - t).as_secs_f64() * 1e3;
-        let back = moved.inverse().transform_points_f32(&ex.pts3d);
-        pool.extend(back.into_iter().zip(ex.pts2d.iter().copied()));
+        let back = moved.inverse().transform_points_f32(&pts3d);
+        pool.extend(back.into_iter().zip(pts2d));
         poses.push(current);
     }
     refined.pass = match config.evaluation.refine_select {
@@ -263,6 +270,29 @@ pub(crate) fn refine<A>(
     };
     refined.pose = poses[refined.pass];
     Ok(refined)
+}
+
+/// The matches whose point (in the frame of a pose that is nearly the camera's: a refinement
+/// pass's moved cloud) is in front of the camera and projects at most `margin` pixels outside
+/// the `[W, H]` grid (pixel centres `0..W`, so the grid spans `-0.5..W - 0.5`).
+fn in_view(
+    pts3d: &[[f32; 3]],
+    pts2d: &[[f32; 2]],
+    camera: &PinholeCamera,
+    [w, h]: [usize; 2],
+    margin: f64,
+) -> (Vec<[f32; 3]>, Vec<[f32; 2]>) {
+    let [w, h] = [w as f64, h as f64];
+    let inside = |v: f64, size: f64| v >= -0.5 - margin && v <= size - 0.5 + margin;
+    pts3d
+        .iter()
+        .zip(pts2d)
+        .filter(|(p, _)| {
+            let p = Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+            camera.project_in_front(&p).is_some_and(|uv| inside(uv.x, w) && inside(uv.y, h))
+        })
+        .map(|(p, uv)| (*p, *uv))
+        .unzip()
 }
 
 /// The index of the largest support, the earliest among equals: a later pass must explain
@@ -790,6 +820,33 @@ mod tests {
         let moved: Rigid3<Perturbed, Camera> =
             Rigid3::new(pose.rotation, pose.translation - nalgebra::Vector3::new(0.5, 0.0, 0.0));
         assert!(consensus(&moved, &pool, &camera, threshold_px) < 5);
+    }
+
+    #[test]
+    fn in_view_keeps_points_in_front_within_the_margin() {
+        // fx = fy = 10, principal point (4, 2) on an 8 × 5 grid (spans -0.5..7.5, -0.5..4.5)
+        let camera = PinholeCamera::new(10.0, 10.0, 4.0, 2.0);
+        let at = |u: f32, v: f32, z: f32| [(u - 4.0) * z / 10.0, (v - 2.0) * z / 10.0, z];
+        let pts3d = [
+            at(3.0, 2.0, 5.0),  // centre
+            at(7.4, 4.4, 2.0),  // inside, by the far corner
+            at(8.2, 2.0, 3.0),  // 0.7 px right of the grid
+            at(3.0, -1.8, 4.0), // 1.3 px above
+            at(-2.0, 2.0, 1.0), // 1.5 px left
+            [0.0, 0.0, -3.0],   // behind the camera
+        ];
+        let pts2d: Vec<[f32; 2]> = (0..pts3d.len()).map(|i| [i as f32, 0.5]).collect();
+        let kept = |margin| {
+            let (p, uv) = in_view(&pts3d, &pts2d, &camera, [8, 5], margin);
+            assert_eq!(p.len(), uv.len());
+            // each kept point keeps its own pixel
+            assert!(p.iter().zip(&uv).all(|(p, uv)| pts3d[uv[0] as usize] == *p));
+            uv.iter().map(|uv| uv[0] as usize).collect::<Vec<_>>()
+        };
+        assert_eq!(kept(0.0), vec![0, 1]);
+        assert_eq!(kept(1.0), vec![0, 1, 2]);
+        assert_eq!(kept(1.4), vec![0, 1, 2, 3]);
+        assert_eq!(kept(100.0), vec![0, 1, 2, 3, 4]);
     }
 
     #[test]
