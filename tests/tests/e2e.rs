@@ -371,7 +371,12 @@ fn evaluation_writes_the_tables_and_the_baselines() {
         assert!(b["registration_recall"].is_number() && b["n_pairs"] == 2, "{row}: {b}");
     }
     let header: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
-    for column in ["perturbation_yaw_deg", "perturbation_translation_m", "no_motion_rte_m"] {
+    for column in [
+        "perturbation_yaw_deg",
+        "perturbation_translation_m",
+        "no_motion_rte_m",
+        "refine_view_dropped",
+    ] {
         assert!(header.contains(&column), "{column} missing from {header:?}");
     }
     for pair in &pairs {
@@ -408,11 +413,22 @@ fn refinement_reports_the_composed_pose_and_keeps_the_first_matches() {
     let last = eval_with(2, RefineSelect::Last, "eval-last");
     // the view filter acts in the refinement passes only: the first pass is untouched
     let filtered = eval_filtered(2, RefineSelect::Consensus, Some(0.0), "eval-filtered");
-    for (a, f) in once.iter().zip(&filtered) {
+    let wide = eval_filtered(2, RefineSelect::Consensus, Some(1e6), "eval-filtered-wide");
+    for (((a, f), w), r) in once.iter().zip(&filtered).zip(&wide).zip(&refined) {
         assert_eq!(a.inlier_ratios, f.inlier_ratios);
         let (ma, mf) = (a.matches.as_ref().unwrap(), f.matches.as_ref().unwrap());
         assert_eq!((&ma.pts2d, &ma.pose), (&mf.pts2d, &mf.pose));
         assert!(f.refine_pass <= 2, "{f:?}");
+        // one count per pass when there is a first pose; none dropped without the filter
+        let passes = if ma.pose.is_some() { 2 } else { 0 };
+        assert_eq!((f.refine_view_dropped.len(), w.refine_view_dropped.len()), (passes, passes));
+        assert_eq!(r.refine_view_dropped, vec![0; passes], "{r:?}");
+        // the first refinement pass sees the same moved cloud and matches under any margin, so
+        // a wider margin drops at most as many (only points behind the camera at 1e6 px)
+        if passes > 0 {
+            let (d0, dw) = (f.refine_view_dropped[0], w.refine_view_dropped[0]);
+            assert!(dw <= d0, "{d0} dropped at 0 px, {dw} at 1e6 px");
+        }
     }
     for ((a, b), c) in once.iter().zip(&refined).zip(&last) {
         assert_eq!(a.refine_pass, 0);

@@ -49,6 +49,9 @@ pub struct PairResult {
     pub pnp_inliers: usize,
     /// The refinement pass whose pose the errors are of (0: the first; `refine_select`).
     pub refine_pass: usize,
+    /// Per refinement pass, the matches `[evaluation] refine_view_margin_px` dropped (0 without
+    /// the filter; empty when the first pass found no pose).
+    pub refine_view_dropped: Vec<usize>,
     /// RTE < τ_t and RRE < τ_r.
     pub success: bool,
     /// The pair's perturbation.
@@ -206,6 +209,8 @@ pub(crate) struct Refined<A> {
     /// Network and PnP time of the passes, ms.
     pub(crate) network_ms: f64,
     pub(crate) pnp_ms: f64,
+    /// Per pass, the matches the view filter dropped.
+    pub(crate) view_dropped: Vec<usize>,
 }
 
 /// `[evaluation] refine_passes` of test-time refinement, for `cfi2p-eval` and `cfi2p-register`:
@@ -225,7 +230,8 @@ pub(crate) fn refine<A>(
     (first_pts3d, first_pts2d): (&[[f32; 3]], &[[f32; 2]]),
 ) -> Result<Refined<A>> {
     let passes = config.evaluation.refine_passes;
-    let mut refined = Refined { pose: first, pass: 0, network_ms: 0.0, pnp_ms: 0.0 };
+    let mut refined =
+        Refined { pose: first, pass: 0, network_ms: 0.0, pnp_ms: 0.0, view_dropped: Vec::new() };
     if passes == 0 {
         return Ok(refined);
     }
@@ -240,6 +246,7 @@ pub(crate) fn refine<A>(
         let batch = batcher(config)?.try_batch(vec![sample.with_cloud_moved(&moved)], device)?;
         let (_, ex) = model.correspondences(batch.input, config.evaluation.count_rule, seed);
         let t_pnp = Instant::now();
+        let found = ex.pts2d.len();
         let (pts3d, pts2d) = match config.evaluation.refine_view_margin_px {
             Some(margin) => {
                 let grid = [sample.grid_width, sample.grid_height];
@@ -247,6 +254,7 @@ pub(crate) fn refine<A>(
             }
             None => (ex.pts3d, ex.pts2d),
         };
+        refined.view_dropped.push(found - pts2d.len());
         if let Ok(sol) = solve_pnp_ransac_f32(&pts3d, &pts2d, &sample.intrinsics, ransac) {
             current = Rigid3::<A, Camera>::from_isometry(sol.pose) * moved.reframe::<A, A>();
         }
@@ -365,12 +373,13 @@ fn evaluate_pair(
         Err(e) => (None, Some(e.to_string()), Vec::new()),
     };
     let first_pose = pose;
-    let mut refine_pass = 0;
+    let (mut refine_pass, mut refine_view_dropped) = (0, Vec::new());
     if let Some(first) = first_pose {
         let first_matches = (&ex.pts3d[..], &ex.pts2d[..]);
         let refined = refine(model, config, &sample, device, ransac, seed, first, first_matches)?;
         pose = Some(refined.pose);
         refine_pass = refined.pass;
+        refine_view_dropped = refined.view_dropped;
         network_ms += refined.network_ms;
         pnp_ms += refined.pnp_ms;
     }
@@ -406,6 +415,7 @@ fn evaluate_pair(
         pnp_error,
         pnp_inliers: inliers.len(),
         refine_pass,
+        refine_view_dropped,
         success,
         perturbation: PerturbationSize::of(&sample),
         no_motion: baselines::no_motion(&sample.gt_pose),
@@ -641,7 +651,7 @@ fn write_outputs(
     csv.push_str(
         ",rte_m,rre_deg,rre_geodesic_deg,success,pnp_inliers,data_ms,network_ms,pnp_ms,pnp_error,\
          perturbation_yaw_deg,perturbation_translation_m,no_motion_rte_m,no_motion_rre_deg,\
-         oracle_rte_m,oracle_rre_deg,refine_pass\n",
+         oracle_rte_m,oracle_rre_deg,refine_pass,refine_view_dropped\n",
     );
     for p in pairs {
         let _ = write!(csv, "{},{},{}", p.index, p.id, p.num_correspondences);
@@ -655,7 +665,7 @@ fn write_outputs(
             |f: fn(&PoseErrors) -> f64| p.oracle.map_or(String::new(), |e| format!("{:.6}", f(&e)));
         let _ = writeln!(
             csv,
-            ",{},{},{},{},{},{:.3},{:.3},{:.3},{},{:.4},{:.4},{:.6},{:.6},{},{},{}",
+            ",{},{},{},{},{},{:.3},{:.3},{:.3},{},{:.4},{:.4},{:.6},{:.6},{},{},{},{}",
             e(|e| e.rte_m),
             e(|e| e.rre_deg),
             e(|e| e.rre_geodesic_deg),
@@ -672,6 +682,7 @@ fn write_outputs(
             oracle(|e| e.rte_m),
             oracle(|e| e.rre_deg),
             p.refine_pass,
+            p.refine_view_dropped.iter().sum::<usize>(),
         );
     }
     checkpoint::write_atomic(&dir.join("pairs.csv"), csv.as_bytes())?;
