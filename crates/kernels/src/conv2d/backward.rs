@@ -1,11 +1,10 @@
-//! The autodiff op of the flex convolution: Burn's forward and input gradient, the weight
-//! gradient as im2col times one GEMM per sample (Burn differentiates the weight through a
-//! convolution whose "kernel" is the whole output map, most of a full-resolution conv's
-//! forward + backward).
+//! The autodiff op of the flex convolution: the forward, the input gradient and the weight
+//! gradient all run on the tiled im2col + GEMM kernel of `host` (Burn runs the forward as
+//! im2col in another layout, the input gradient as a transposed convolution and the weight
+//! gradient as a convolution whose "kernel" is the whole output map).
 
 use burn::prelude::*;
 use burn::tensor::ops::ConvOptions;
-use burn_backend::ops::ModuleOps;
 use burn_dispatch::backends::Flex;
 use burn_dispatch::backends::autodiff::NodeId;
 use burn_dispatch::backends::autodiff::checkpoint::base::Checkpointer;
@@ -14,8 +13,12 @@ use burn_dispatch::backends::autodiff::grads::Gradients;
 use burn_dispatch::backends::autodiff::ops::{Backward, Ops, OpsKind};
 use burn_dispatch::backends::flex::FlexTensor;
 
-use super::im2col::Im2col;
-use crate::flex::{AdTensor, contiguous, flex, flex_from_vec, from_ad, host_f32, inner, into_ad};
+use super::host::{self, Geometry};
+use burn_backend::AutodiffBackend;
+
+use crate::flex::{
+    AdTensor, FlexAd, contiguous, flex, flex_from_vec, from_ad, host_f32, inner, into_ad,
+};
 
 /// See the module doc.
 #[derive(Debug)]
@@ -33,66 +36,74 @@ impl Backward<Flex, 3> for Conv2dBackward {
         let [node_x, node_weight, node_bias] = ops.parents;
         let grad = grads.consume::<Flex>(&ops.node);
         let (x_state, weight_state, options) = ops.state;
-        let x = checkpointer.retrieve_node_output::<FlexTensor>(x_state);
-        let weight = checkpointer.retrieve_node_output::<FlexTensor>(weight_state);
+        let x = contiguous(&checkpointer.retrieve_node_output::<FlexTensor>(x_state));
+        let weight = contiguous(&checkpointer.retrieve_node_output::<FlexTensor>(weight_state));
         let grad_t = inner::<4>(grad);
-        if let Some(node) = node_x {
-            let gx = Flex::conv2d_x_backward(
-                x.clone(),
-                weight.clone(),
-                flex(grad_t.clone()),
-                options.clone(),
+        let [batch, cout, ho, wo] = grad_t.dims();
+        let geometry = geometry(&x, &weight, &options);
+        debug_assert_eq!([cout, ho, wo], [geometry.cout, geometry.output[0], geometry.output[1]]);
+        if node_x.is_some() || node_weight.is_some() {
+            let grad_c = contiguous(&flex(grad_t.clone()));
+            let w_rows = host::weight_rows(host_f32(&weight), &geometry);
+            let (dx, dw) = host::backward(
+                host_f32(&x),
+                host_f32(&grad_c),
+                batch,
+                &w_rows,
+                &geometry,
+                [node_x.is_some(), node_weight.is_some()],
             );
-            grads.register::<Flex>(node.id, gx);
-        }
-        if let Some(node) = node_weight {
-            let weight_dims: [usize; 4] =
-                weight.layout().shape().to_vec().try_into().expect("4-d conv weight");
-            let gw = conv2d_weight_grad(&x, grad_t.clone(), weight_dims, &options);
-            grads.register::<Flex>(node.id, flex(gw));
+            if let (Some(node), Some(dx)) = (node_x, dx) {
+                let [ih, iw] = geometry.input;
+                grads.register::<Flex>(
+                    node.id,
+                    flex_from_vec(dx, vec![batch, geometry.cin, ih, iw]),
+                );
+            }
+            if let (Some(node), Some(dw)) = (node_weight, dw) {
+                let [kh, kw] = geometry.kernel;
+                grads
+                    .register::<Flex>(node.id, flex_from_vec(dw, vec![cout, geometry.cin, kh, kw]));
+            }
         }
         if let Some(node) = node_bias {
-            let [_, cout, _, _] = grad_t.dims();
             let gb = grad_t.swap_dims(0, 1).reshape([cout as i32, -1]).sum_dim(1).reshape([cout]);
             grads.register::<Flex>(node.id, flex(gb));
         }
     }
 }
 
-/// The weight gradient `Σ_b grad[b] · im2col(x[b])ᵀ`, one sample at a time so the im2col
-/// matrix (9·Cin × Ho·Wo, 189 MB for 64 channels at 160 × 512) exists once.
-fn conv2d_weight_grad(
-    x: &FlexTensor,
-    grad: Tensor<4>,
-    weight_dims: [usize; 4],
-    options: &ConvOptions<2>,
-) -> Tensor<4> {
-    let [cout, cin, kh, kw] = weight_dims;
-    let [b, _, ho, wo] = grad.dims();
-    let x = contiguous(x);
-    let dims = x.layout().shape().to_vec();
-    let [h, w] = [dims[2], dims[3]];
-    let xs = host_f32(&x);
-    let geometry = Im2col {
+/// The shapes of `conv2d(x, weight)` with `options` (contiguous flex tensors).
+fn geometry(x: &FlexTensor, weight: &FlexTensor, options: &ConvOptions<2>) -> Geometry {
+    let xd: [usize; 4] = x.layout().shape().to_vec().try_into().expect("4-d conv input");
+    let wd: [usize; 4] = weight.layout().shape().to_vec().try_into().expect("4-d conv weight");
+    let ([_, cin, h, w], [cout, _, kh, kw]) = (xd, wd);
+    let ([pt, pl], [pb, pr], [sh, sw]) =
+        (options.padding_begin(), options.padding_end(), options.stride);
+    Geometry {
+        cin,
+        cout,
         input: [h, w],
         kernel: [kh, kw],
-        stride: options.stride,
-        pad: options.padding_begin(),
-        output: [ho, wo],
-    };
-    let mut acc: Option<Tensor<2>> = None;
-    for bi in 0..b {
-        let plane = &xs[bi * cin * h * w..(bi + 1) * cin * h * w];
-        let cols =
-            inner::<2>(flex_from_vec(geometry.cols(plane, cin), vec![cin * kh * kw, ho * wo]));
-        let g = grad.clone().narrow(0, bi, 1).reshape([cout, ho * wo]);
-        let part = g.matmul(cols.transpose());
-        acc = Some(match acc {
-            Some(a) => a + part,
-            None => part,
-        });
+        stride: [sh, sw],
+        pad: [pt, pl],
+        output: [(h + pt + pb - kh) / sh + 1, (w + pl + pr - kw) / sw + 1],
     }
-    acc.expect("batch of at least one").reshape([cout, cin, kh, kw])
+}
+
+/// The host forward on flex tensors: `[B, Cin, H, W]` → `[B, Cout, Ho, Wo]`.
+pub(super) fn forward_host(
+    x: &FlexTensor,
+    weight: &FlexTensor,
+    bias: &FlexTensor,
+    options: &ConvOptions<2>,
+) -> FlexTensor {
+    let (x, weight, bias) = (contiguous(x), contiguous(weight), contiguous(bias));
+    let g = geometry(&x, &weight, options);
+    let batch = x.layout().shape()[0];
+    let w_rows = host::weight_rows(host_f32(&weight), &g);
+    let y = host::forward(host_f32(&x), batch, &w_rows, host_f32(&bias), &g);
+    flex_from_vec(y, vec![batch, g.cout, g.output[0], g.output[1]])
 }
 
 /// Whether [`conv2d`] takes the custom path for these options: ungrouped and undilated.
@@ -100,8 +111,8 @@ fn conv2d_supported(options: &ConvOptions<2>) -> bool {
     options.groups == 1 && options.dilation == [1, 1]
 }
 
-/// `conv2d(x, weight, bias)` on flex autodiff with the GEMM weight gradient of
-/// [`Conv2dBackward`]; `None` when the options are not supported.
+/// `conv2d(x, weight, bias)` on flex autodiff with the host kernel and [`Conv2dBackward`];
+/// `None` when the options are not supported.
 ///
 /// # Shapes
 /// - `x`: `[B, Cin, H, W]`, `weight`: `[Cout, Cin, kh, kw]`, `bias`: `[Cout]`
@@ -115,14 +126,14 @@ pub(super) fn conv2d(
     if !conv2d_supported(options) {
         return None;
     }
-    let (x, weight, bias) = (into_ad(x.clone()), into_ad(weight.clone()), into_ad(bias.clone()));
+    // an input without autodiff (a frozen network's output) becomes an untracked leaf
+    let x = match x.clone().try_into_primitive::<FlexAd>() {
+        Ok(x) => x,
+        Err(_) => FlexAd::from_inner(flex(x.clone())),
+    };
+    let (weight, bias) = (into_ad(weight.clone()), into_ad(bias.clone()));
     let forward = |x: &AdTensor, w: &AdTensor, b: &AdTensor| {
-        flex(burn::tensor::module::conv2d(
-            inner::<4>(x.primitive().clone()),
-            inner(w.primitive().clone()),
-            Some(inner(b.primitive().clone())),
-            options.clone(),
-        ))
+        forward_host(x.primitive(), w.primitive(), b.primitive(), options)
     };
     let out = match Conv2dBackward
         .prepare::<NoCheckpointing>([x.node(), weight.node(), bias.node()])
@@ -137,4 +148,21 @@ pub(super) fn conv2d(
         OpsKind::UnTracked(prep) => prep.finish(forward(&x, &weight, &bias)),
     };
     Some(from_ad(out))
+}
+
+/// `conv2d(x, weight, bias)` on a flex device without autodiff (the host forward); `None` when
+/// the options are not supported or the tensors are not flex's (ndarray).
+pub(super) fn conv2d_inference(
+    x: &Tensor<4>,
+    weight: &Tensor<4>,
+    bias: &Tensor<1>,
+    options: &ConvOptions<2>,
+) -> Option<Tensor<4>> {
+    if !conv2d_supported(options) {
+        return None;
+    }
+    let x = x.clone().try_into_primitive::<Flex>().ok()?;
+    let w = weight.clone().try_into_primitive::<Flex>().ok()?;
+    let b = bias.clone().try_into_primitive::<Flex>().ok()?;
+    Some(inner(forward_host(&x, &w, &b, options)))
 }
