@@ -4,10 +4,12 @@
 //! training step at batch 3 (`--fine-batch`, 0 to skip), each with the
 //! device → host reads it made (`cfi2p_kernels::readback`: on a GPU, transfers); then the fine
 //! step's breakdown (each stage's forward, the masked blocks' backward against the whole) and
-//! its OT alone under autodiff at the step's size.
+//! its OT alone under autodiff at the step's size; then the training loader alone on the KITTI
+//! frames of `shared/data` (samples a second, `--only loader`). Each training step is timed `--runs` times
+//! after one warm-up step and reported as medians, with its cost per sample.
 //!
 //! ```sh
-//! RAYON_NUM_THREADS=2 cargo run --release -p cfi2p-train --example bench -- [--backend flex] [--train-batches 1,8] [--fine-batch 3] [--runs 3] [--only eval|train]
+//! RAYON_NUM_THREADS=2 cargo run --release -p cfi2p-train --example bench -- [--backend flex] [--train-batches 1,8] [--fine-batch 3] [--runs 3] [--only eval|train|loader]
 //! ```
 //!
 //! Uses the parity fixtures (official random weights and the KITTI sample, ~100 candidates)
@@ -45,6 +47,36 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 fn describe(r: Readbacks) -> String {
     format!("{} ({:.1} KiB)", r.reads, r.bytes as f64 / 1024.0)
+}
+
+/// The timed steps after a warm-up: each part's median.
+#[derive(Default)]
+struct StepTimes {
+    forward: Vec<f64>,
+    backward: Vec<f64>,
+    total: Vec<f64>,
+    reads: Option<Readbacks>,
+}
+
+impl StepTimes {
+    fn push(&mut self, forward: f64, backward: f64, total: f64, reads: Readbacks) {
+        self.forward.push(forward);
+        self.backward.push(backward);
+        self.total.push(total);
+        self.reads = Some(reads);
+    }
+
+    /// Prints the medians (the total's median, not the parts' sum) and the per-sample cost.
+    fn report(self, what: &str, b: usize) {
+        let n = self.total.len();
+        let (f, bw, t) = (median(self.forward), median(self.backward), median(self.total));
+        println!("{what}, median of {n}: forward {f:.3} s, backward {bw:.3} s, total {t:.3} s");
+        println!("| {what} fwd+bwd+Adam (median of {n}) | {t:.3} s |");
+        println!("| {what} per sample | {:.3} s |", t / b as f64);
+        if let Some(reads) = self.reads {
+            println!("device → host reads of the step: {}", describe(reads));
+        }
+    }
 }
 
 fn arg(name: &str) -> Option<String> {
@@ -114,15 +146,56 @@ fn main() {
     println!("parameters: {}", num_parameters(&model));
 
     let only = arg("--only");
-    if only.as_deref() != Some("train") {
+    if only.is_none() || only.as_deref() == Some("eval") {
         bench_eval(&model, &config, &input, runs);
     }
-    if only.as_deref() != Some("eval") {
-        bench_train(&config, &input, &device, &train_batches);
+    if only.is_none() || only.as_deref() == Some("train") {
+        bench_train(&config, &input, &device, &train_batches, runs);
         let fine_batch: usize = arg("--fine-batch").map_or(3, |b| b.parse().expect("fine batch"));
         if fine_batch > 0 {
-            bench_fine_train(&config, &input, weights.as_ref(), &device, fine_batch);
+            bench_fine_train(&config, &input, weights.as_ref(), &device, fine_batch, runs);
         }
+    }
+    if only.as_deref() == Some("loader") || only.is_none() {
+        bench_loader(&device, &train_batches, runs);
+    }
+}
+
+/// The training loader alone, as the trainer runs it on its background thread (the frames read
+/// and processed on the rayon pool, then the batcher's targets and tensors): samples a second
+/// on the KITTI frames of `shared/data` (sequence 04, both cameras) with the reference
+/// processing (40960 points, 1280 nodes), to hold against a training step's samples a second.
+fn bench_loader(device: &Device, batches: &[usize], runs: usize) {
+    let Some(root) = cfi2p_testkit::shared_path("data/kitti-odometry").filter(|r| r.is_dir())
+    else {
+        println!("loader: skipped, no shared/data/kitti-odometry");
+        return;
+    };
+    let file = cfi2p_testkit::workspace_root().join("configs/kitti-seq04.toml");
+    let mut config = cfi2p_train::ExperimentConfig::from_file(&file).expect("kitti-seq04 config");
+    config.data.root = Some(root);
+    config.data.processing = Some(cfi2p_data::ProcessingConfig::kitti());
+    let source = cfi2p_train::trainer::open_source(&config, cfi2p_data::kitti::Split::Train)
+        .expect("train split");
+    let batcher = cfi2p_train::trainer::batcher(&config).expect("batcher");
+    for &b in batches {
+        let b = b.min(source.len());
+        let mut times = Vec::new();
+        for run in 0..=runs {
+            let indices: Vec<usize> = (0..b).map(|i| (run * b + i) % source.len()).collect();
+            let t = Instant::now();
+            let samples = source.get_many(&indices, run as u64).expect("samples");
+            let batch = batcher.try_batch(samples, device).expect("batch");
+            let _ = batch.gt_scores_c.into_data();
+            if run > 0 {
+                times.push(t.elapsed().as_secs_f64());
+            }
+        }
+        let t = median(times);
+        println!(
+            "| loader alone, B = {b} (median of {runs}) | {t:.3} s, {:.1} samples/s |",
+            b as f64 / t
+        );
     }
 }
 
@@ -159,6 +232,7 @@ fn bench_fine_train(
     weights: Option<&StateDict>,
     device: &Device,
     b: usize,
+    runs: usize,
 ) {
     let ad = device.clone().autodiff();
     let mut model = config.init(&ad);
@@ -168,12 +242,14 @@ fn bench_fine_train(
     let mut optim = adam();
     let batch = replicate(input, b, &ad);
     let mut ot_shape = [0; 3];
-    for step in 0..2 {
+    let mut times = StepTimes::default();
+    let mut candidates = 0;
+    for step in 0..=runs {
         let t = Instant::now();
         let before = readback::on_this_thread();
-        let replay = SamplingReplay { seed: step, ..Default::default() };
+        let replay = SamplingReplay { seed: step as u64, ..Default::default() };
         let out = model.forward(batch.clone(), &Candidates::Predicted, &replay);
-        let candidates = out.sampling.b_idx.len();
+        candidates = out.sampling.b_idx.len();
         let [_, m1, n1] = out.fine_log_assign.dims();
         ot_shape = [candidates, m1 - 1, n1 - 1];
         let loss = out.fine_log_assign.mean();
@@ -184,17 +260,16 @@ fn bench_fine_train(
         model = optim.step(5e-4, model, grads);
         let total = t.elapsed().as_secs_f64();
         let reads = readback::on_this_thread() - before;
-        let what = if step == 0 { "warm-up" } else { "timed" };
-        println!(
-            "{what} fine step B = {b} (L = {candidates}): forward {t_fwd:.3} s, backward {t_bwd:.3} s, Adam {:.3} s",
-            total - t_fwd - t_bwd
-        );
-        if step == 1 {
-            println!("| fine training step fwd+bwd+Adam, B = {b} | {total:.3} s |");
-            println!("| fine training step per sample, B = {b} | {:.3} s |", total / b as f64);
-            println!("device → host reads of the step: {}", describe(reads));
+        if step == 0 {
+            println!(
+                "warm-up fine step B = {b} (L = {candidates}): forward {t_fwd:.3} s, backward {t_bwd:.3} s, Adam {:.3} s",
+                total - t_fwd - t_bwd
+            );
+        } else {
+            times.push(t_fwd, t_bwd, total, reads);
         }
     }
+    times.report(&format!("fine training step B = {b} (L = {candidates})"), b);
     println!("peak RSS after the fine step: {:.0} MiB", peak_rss_mib());
     fine_train_breakdown(&model, &batch);
     fine_ot_alone(&ad, ot_shape, config.sinkhorn_iters);
@@ -454,6 +529,7 @@ fn bench_train(
     input: &FineInput,
     device: &Device,
     train_batches: &[usize],
+    runs: usize,
 ) {
     if std::env::args().any(|a| a == "--breakdown") {
         train_breakdown(config, input, device, train_batches[0]);
@@ -473,7 +549,8 @@ fn bench_train(
             pt2node: Tensor::cat(vec![x.pt2node.clone(); b], 0).autodiff(),
             node2proxy: Tensor::cat(vec![x.node2proxy.clone(); b], 0).autodiff(),
         };
-        for step in 0..2 {
+        let mut times = StepTimes::default();
+        for step in 0..=runs {
             let t = Instant::now();
             let before = readback::on_this_thread();
             let out = coarse.forward(batch.clone());
@@ -486,20 +563,16 @@ fn bench_train(
             coarse = optim.step(1e-3, coarse, grads);
             let total = t.elapsed().as_secs_f64();
             let reads = readback::on_this_thread() - before;
-            let what = if step == 0 { "warm-up" } else { "timed" };
-            println!(
-                "{what} step B = {b}: forward {t_fwd:.3} s, backward {t_bwd:.3} s, Adam {:.3} s",
-                total - t_fwd - t_bwd
-            );
-            if step == 1 {
-                println!("| coarse training step fwd+bwd+Adam, B = {b} | {total:.3} s |");
+            if step == 0 {
                 println!(
-                    "| coarse training step per sample, B = {b} | {:.3} s |",
-                    total / b as f64
+                    "warm-up step B = {b}: forward {t_fwd:.3} s, backward {t_bwd:.3} s, Adam {:.3} s",
+                    total - t_fwd - t_bwd
                 );
-                println!("device → host reads of the step: {}", describe(reads));
+            } else {
+                times.push(t_fwd, t_bwd, total, reads);
             }
         }
+        times.report(&format!("coarse training step B = {b}"), b);
         println!("peak RSS after B = {b}: {:.0} MiB", peak_rss_mib());
     }
 }
