@@ -43,11 +43,10 @@ impl Backward<Flex, 3> for Conv2dBackward {
         let geometry = geometry(&x, &weight, &options);
         debug_assert_eq!([cout, ho, wo], [geometry.cout, geometry.output[0], geometry.output[1]]);
         if node_x.is_some() || node_weight.is_some() {
-            let grad_c = contiguous(&flex(grad_t.clone()));
             let w_rows = host::weight_rows(host_f32(&weight), &geometry);
             let (dx, dw) = host::backward(
                 host_f32(&x),
-                host_f32(&grad_c),
+                grad_t.clone().reshape([batch * cout, ho * wo]),
                 batch,
                 &w_rows,
                 &geometry,

@@ -144,10 +144,9 @@ fn channels_last(x: &[f32], c: usize, p: usize) -> Vec<f32> {
     out
 }
 
-/// `[P, C]` → `[C, P]`.
-fn channels_first(x: &[f32], c: usize, p: usize) -> Vec<f32> {
+/// `[P, C]` → `[C, P]`, into `out`.
+fn channels_first(x: &[f32], c: usize, p: usize, out: &mut [f32]) {
     const BLOCK: usize = 64;
-    let mut out = vec![0f32; c * p];
     out.par_chunks_mut(p.max(1)).enumerate().for_each(|(ci, dst)| {
         for (b, chunk) in dst.chunks_mut(BLOCK).enumerate() {
             for (j, o) in chunk.iter_mut().enumerate() {
@@ -155,15 +154,15 @@ fn channels_first(x: &[f32], c: usize, p: usize) -> Vec<f32> {
             }
         }
     });
-    out
 }
 
 fn matrix(values: Vec<f32>, rows: usize, cols: usize) -> Tensor<2> {
     inner(flex_from_vec(values, vec![rows, cols]))
 }
 
-fn values(t: Tensor<2>) -> Vec<f32> {
-    host_f32(&crate::flex::contiguous(&flex(t))).to_vec()
+/// Calls `f` on a matrix's values, without copying them when they are contiguous.
+fn with_values<R>(t: Tensor<2>, f: impl FnOnce(&[f32]) -> R) -> R {
+    f(host_f32(&crate::flex::contiguous(&flex(t))))
 }
 
 /// The weight `[Cout, Cin, kh, kw]` as `[Cout, kh·kw·Cin]` rows in the im2col order.
@@ -197,25 +196,27 @@ pub(super) fn forward(
         for rows in g.tiles() {
             let n = rows.len() * wo;
             let cols = matrix(g.cols(&x_last, rows.clone()), n, g.k());
-            let tile = values(w_rows.clone().matmul(cols.transpose())); // [Cout, n]
             let at = rows.start * wo;
-            y_b.par_chunks_mut(p_out).zip(tile.par_chunks(n)).zip(bias).for_each(
-                |((dst, src), &bias)| {
-                    for (d, s) in dst[at..at + n].iter_mut().zip(src) {
-                        *d = s + bias;
-                    }
-                },
-            );
+            with_values(w_rows.clone().matmul(cols.transpose()), |tile| {
+                // tile: [Cout, n]
+                y_b.par_chunks_mut(p_out).zip(tile.par_chunks(n)).zip(bias).for_each(
+                    |((dst, src), &bias)| {
+                        for (d, s) in dst[at..at + n].iter_mut().zip(src) {
+                            *d = s + bias;
+                        }
+                    },
+                );
+            });
         }
     }
     y
 }
 
 /// The input gradient `[B, Cin, H, W]` and the weight gradient `[Cout, Cin, kh, kw]` of
-/// [`forward`] for the output gradient `grad: [B, Cout, Ho, Wo]` (contiguous values).
+/// [`forward`] for the output gradient `grad: [B·Cout, Ho·Wo]`.
 pub(super) fn backward(
     x: &[f32],
-    grad: &[f32],
+    grad: Tensor<2>,
     batch: usize,
     w_rows: &Tensor<2>,
     g: &Geometry,
@@ -223,11 +224,11 @@ pub(super) fn backward(
 ) -> (Option<Vec<f32>>, Option<Vec<f32>>) {
     let [want_x, want_w] = want;
     let ([h, w], [_, wo], cin, cout) = (g.input, g.output, g.cin, g.cout);
-    let (p_in, p_out) = (h * w, g.output[0] * wo);
+    let p_in = h * w;
     let mut dx = want_x.then(|| vec![0f32; batch * cin * p_in]);
     let mut dw_rows: Option<Tensor<2>> = None;
     for b in 0..batch {
-        let g_b = matrix(grad[b * cout * p_out..(b + 1) * cout * p_out].to_vec(), cout, p_out);
+        let g_b = grad.clone().narrow(0, b * cout, cout); // [Cout, P_out]
         let x_last =
             want_w.then(|| channels_last(&x[b * cin * p_in..(b + 1) * cin * p_in], cin, p_in));
         let mut dx_last = want_x.then(|| vec![0f32; p_in * cin]);
@@ -243,17 +244,17 @@ pub(super) fn backward(
                 });
             }
             if let Some(dx_last) = &mut dx_last {
-                let dcols = values(g_tile.transpose().matmul(w_rows.clone())); // [n, K]
-                g.col2im_add(&dcols, rows, dx_last);
+                let dcols = g_tile.transpose().matmul(w_rows.clone()); // [n, K]
+                with_values(dcols, |dcols| g.col2im_add(dcols, rows, dx_last));
             }
         }
         if let (Some(dx), Some(dx_last)) = (&mut dx, dx_last) {
-            dx[b * cin * p_in..(b + 1) * cin * p_in]
-                .copy_from_slice(&channels_first(&dx_last, cin, p_in));
+            channels_first(&dx_last, cin, p_in, &mut dx[b * cin * p_in..(b + 1) * cin * p_in]);
         }
     }
     let dw = dw_rows.map(|rows| {
-        let (taps, rows) = (g.taps(), values(rows));
+        let taps = g.taps();
+        let rows = with_values(rows, <[f32]>::to_vec);
         let mut dw = vec![0f32; cout * cin * taps];
         for co in 0..cout {
             for ci in 0..cin {
