@@ -46,46 +46,55 @@ pub fn farthest_point_sampling(points: &[[f64; 3]], k: usize, start: usize) -> V
         return selected;
     }
     // Structure of arrays and 8 independent lanes, so the update and the running maximum
-    // vectorise; then the first index of the maximum. The same float64 values and the same
-    // first-maximum rule as numpy's two passes (`np.minimum`, `np.argmax`).
-    const LANES: usize = 8;
-    let n = points.len();
+    // vectorise (`update_max`); then the first index of the maximum. The same float64 values
+    // and the same first-maximum rule as numpy's two passes (`np.minimum`, `np.argmax`).
     let xs: Vec<f64> = points.iter().map(|p| p[0]).collect();
     let ys: Vec<f64> = points.iter().map(|p| p[1]).collect();
     let zs: Vec<f64> = points.iter().map(|p| p[2]).collect();
-    let mut distances = vec![f64::INFINITY; n];
-    let update = |d: &mut f64, x: f64, y: f64, z: f64, c: (f64, f64, f64)| -> f64 {
-        let (dx, dy, dz) = (c.0 - x, c.1 - y, c.2 - z);
-        let new = dx * dx + dy * dy + dz * dz;
-        *d = if new < *d { new } else { *d };
-        *d
-    };
+    let mut distances = vec![f64::INFINITY; points.len()];
     let mut current = start;
     for _ in 0..k {
         selected.push(current);
-        let c = (xs[current], ys[current], zs[current]);
-        let mut lanes = [f64::NEG_INFINITY; LANES];
-        let body = n / LANES * LANES;
-        for (((d, x), y), z) in distances[..body]
-            .chunks_exact_mut(LANES)
-            .zip(xs.chunks_exact(LANES))
-            .zip(ys.chunks_exact(LANES))
-            .zip(zs.chunks_exact(LANES))
-        {
-            for j in 0..LANES {
-                let v = update(&mut d[j], x[j], y[j], z[j], c);
-                lanes[j] = if v > lanes[j] { v } else { lanes[j] };
-            }
-        }
-        let mut max = lanes.iter().fold(f64::NEG_INFINITY, |m, &v| if v > m { v } else { m });
-        for i in body..n {
-            let v = update(&mut distances[i], xs[i], ys[i], zs[i], c);
-            max = if v > max { v } else { max };
-        }
+        let c = [xs[current], ys[current], zs[current]];
+        let max = update_max(&mut distances, [&xs, &ys, &zs], c);
         // Non-finite input (a caller bug: clouds are checked finite on loading) must not panic.
         current = distances.iter().position(|&d| d == max).unwrap_or(0);
     }
     selected
+}
+
+/// `d = min(d, |p − c|²)` for every point, returning the largest `d`. Compiled for AVX-512 and
+/// AVX2 as well, chosen at run time (the build targets baseline x86-64); no FMA contraction in
+/// Rust, so every target gives numpy's values bit for bit.
+#[multiversion::multiversion(targets("x86_64+avx512f+avx2+fma", "x86_64+avx2+fma", "aarch64+neon"))]
+fn update_max(distances: &mut [f64], [xs, ys, zs]: [&[f64]; 3], c: [f64; 3]) -> f64 {
+    const LANES: usize = 8;
+    let n = distances.len();
+    let update = |d: &mut f64, x: f64, y: f64, z: f64| -> f64 {
+        let (dx, dy, dz) = (c[0] - x, c[1] - y, c[2] - z);
+        let new = dx * dx + dy * dy + dz * dz;
+        *d = if new < *d { new } else { *d };
+        *d
+    };
+    let mut lanes = [f64::NEG_INFINITY; LANES];
+    let body = n / LANES * LANES;
+    for (((d, x), y), z) in distances[..body]
+        .chunks_exact_mut(LANES)
+        .zip(xs.chunks_exact(LANES))
+        .zip(ys.chunks_exact(LANES))
+        .zip(zs.chunks_exact(LANES))
+    {
+        for j in 0..LANES {
+            let v = update(&mut d[j], x[j], y[j], z[j]);
+            lanes[j] = if v > lanes[j] { v } else { lanes[j] };
+        }
+    }
+    let mut max = lanes.iter().fold(f64::NEG_INFINITY, |m, &v| if v > m { v } else { m });
+    for i in body..n {
+        let v = update(&mut distances[i], xs[i], ys[i], zs[i]);
+        max = if v > max { v } else { max };
+    }
+    max
 }
 
 /// The index of the nearest node of every point (1-NN, squared Euclidean), as the reference's
