@@ -66,7 +66,11 @@ pub fn farthest_point_sampling(points: &[[f64; 3]], k: usize, start: usize) -> V
 /// `d = min(d, |p − c|²)` for every point, returning the largest `d`. Compiled for AVX-512 and
 /// AVX2 as well, chosen at run time (the build targets baseline x86-64); no FMA contraction in
 /// Rust, so every target gives numpy's values bit for bit.
-#[multiversion::multiversion(targets("x86_64+avx512f+avx2+fma", "x86_64+avx2+fma", "aarch64+neon"))]
+#[multiversion::multiversion(targets(
+    "x86_64+avx512f+avx2+fma",
+    "x86_64+avx2+fma",
+    "aarch64+neon"
+))]
 fn update_max(distances: &mut [f64], [xs, ys, zs]: [&[f64]; 3], c: [f64; 3]) -> f64 {
     const LANES: usize = 8;
     let n = distances.len();

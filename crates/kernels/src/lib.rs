@@ -11,7 +11,7 @@
 //! | [`mlp_gelu()`] | Burn's linears and GELU | fused, chunked host GEMMs (CPU inference); the same with both dropouts + backward (flex autodiff) |
 //! | [`log_optimal_transport()`] | log-domain Sinkhorn on tensors | exp-domain f64 host loop (CPU inference); the same keeping its scalings + backward (flex autodiff) |
 //! | [`batch_norm_train()`] | Burn's `batch_norm_train` | host forward + backward (flex autodiff) |
-//! | [`conv2d()`] | `Conv2d::forward` | im2col × GEMM weight gradient (flex autodiff) |
+//! | [`conv2d()`] | `Conv2d::forward` | tiled im2col × GEMM forward, input and weight gradient (flex, with and without autodiff) |
 //! | [`group_softmax_sum()`] | gathers and scatters | fused host op + backward (flex) |
 //! | [`neighbour_softmax_sum()`] | softmax · values | fused host op + backward (flex) |
 //! | [`pointwise_conv1d()`] | `Conv1d::forward` | a batched matmul (two-GEMM backward) |

@@ -105,9 +105,12 @@ pub(super) fn forward_host(
     flex_from_vec(y, vec![batch, g.cout, g.output[0], g.output[1]])
 }
 
-/// Whether [`conv2d`] takes the custom path for these options: ungrouped and undilated.
-fn conv2d_supported(options: &ConvOptions<2>) -> bool {
-    options.groups == 1 && options.dilation == [1, 1]
+/// Whether [`conv2d`] takes the custom path: ungrouped, undilated, and a kernel that fits in
+/// the padded input (anything else is left to Burn, and its errors).
+fn conv2d_supported(x: &Tensor<4>, weight: &Tensor<4>, options: &ConvOptions<2>) -> bool {
+    let ([_, _, h, w], [_, _, kh, kw]) = (x.dims(), weight.dims());
+    let ([pt, pl], [pb, pr]) = (options.padding_begin(), options.padding_end());
+    options.groups == 1 && options.dilation == [1, 1] && h + pt + pb >= kh && w + pl + pr >= kw
 }
 
 /// `conv2d(x, weight, bias)` on flex autodiff with the host kernel and [`Conv2dBackward`];
@@ -122,7 +125,7 @@ pub(super) fn conv2d(
     bias: &Tensor<1>,
     options: &ConvOptions<2>,
 ) -> Option<Tensor<4>> {
-    if !conv2d_supported(options) {
+    if !conv2d_supported(x, weight, options) {
         return None;
     }
     // an input without autodiff (a frozen network's output) becomes an untracked leaf
@@ -157,7 +160,7 @@ pub(super) fn conv2d_inference(
     bias: &Tensor<1>,
     options: &ConvOptions<2>,
 ) -> Option<Tensor<4>> {
-    if !conv2d_supported(options) {
+    if !conv2d_supported(x, weight, options) {
         return None;
     }
     let x = x.clone().try_into_primitive::<Flex>().ok()?;

@@ -18,8 +18,9 @@ use rayon::prelude::*;
 
 use crate::flex::{flex, flex_from_vec, host_f32, inner};
 
-/// Output pixels per tile: a 4096 × 576 im2col tile is 9 MiB; measured against 2048 and
-/// 8192 on the 64-channel 160 × 512 convolution (within 5 %, 4096 the fastest).
+/// Output pixels per tile: a 4096 × 576 im2col tile is 9 MiB, and a GEMM of 4096 columns
+/// already runs at the speed of one of 81920 (205 against 209 GFLOP/s measured for the
+/// forward's shape). Not tuned further.
 const TILE_PIXELS: usize = 4096;
 
 /// The shapes of one convolution.

@@ -164,12 +164,25 @@ mod tests {
     }
 
     #[test]
-    fn the_kernel_declines_dilation() {
+    fn the_kernel_declines_dilation_and_kernels_larger_than_the_input() {
         let device = Device::flex().autodiff();
         let x = Tensor::<4>::zeros([1, 2, 5, 6], &device);
         let w = Tensor::<4>::zeros([3, 2, 3, 3], &device);
         let bias = Tensor::<1>::zeros([3], &device);
         let dilated = burn::tensor::ops::ConvOptions::new([1, 1], [1, 1], [2, 2], 1);
         assert!(backward::conv2d(&x, &w, &bias, &dilated).is_none());
+        // a 7×7 kernel on a 5×6 input padded by 0: no output pixel at all
+        let (big, none) = (
+            Tensor::<4>::zeros([3, 2, 7, 7], &device),
+            burn::tensor::ops::ConvOptions::new([1, 1], [0, 0], [1, 1], 1),
+        );
+        assert!(backward::conv2d(&x, &big, &bias, &none).is_none());
+        let plain = Device::flex();
+        let (x, big, bias) = (
+            Tensor::<4>::zeros([1, 2, 5, 6], &plain),
+            Tensor::<4>::zeros([3, 2, 7, 7], &plain),
+            Tensor::<1>::zeros([3], &plain),
+        );
+        assert!(backward::conv2d_inference(&x, &big, &bias, &none).is_none());
     }
 }
