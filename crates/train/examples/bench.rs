@@ -79,6 +79,41 @@ impl StepTimes {
     }
 }
 
+/// A training step as the trainer runs it, once untimed (so the allocator is warm) and then
+/// `runs` times: `loss_of(model, step)` (the forward and its loss), the loss read to the host
+/// (the trainer logs and checks every step's), backward, Adam at `lr`.
+fn timed_steps<M: Module>(
+    mut model: M,
+    lr: f64,
+    runs: usize,
+    what: &str,
+    mut loss_of: impl FnMut(&M, usize) -> Tensor<1>,
+) -> (M, StepTimes) {
+    let mut optim = adam();
+    let mut times = StepTimes::default();
+    for step in 0..=runs {
+        let t = Instant::now();
+        let before = readback::on_this_thread();
+        let loss = loss_of(&model, step);
+        let _ = readback::scalar(loss.clone());
+        let t_fwd = t.elapsed().as_secs_f64();
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        let t_bwd = t.elapsed().as_secs_f64() - t_fwd;
+        model = optim.step(lr, model, grads);
+        let total = t.elapsed().as_secs_f64();
+        let reads = readback::on_this_thread() - before;
+        if step == 0 {
+            println!(
+                "warm-up {what}: forward {t_fwd:.3} s, backward {t_bwd:.3} s, Adam {:.3} s",
+                total - t_fwd - t_bwd
+            );
+        } else {
+            times.push(t_fwd, t_bwd, total, reads);
+        }
+    }
+    (model, times)
+}
+
 fn arg(name: &str) -> Option<String> {
     let args: Vec<String> = std::env::args().collect();
     args.iter().position(|a| a == name).and_then(|i| args.get(i + 1).cloned())
@@ -239,36 +274,17 @@ fn bench_fine_train(
     if let Some(w) = weights {
         load_state_dict(&mut model, w, true).expect("load");
     }
-    let mut optim = adam();
     let batch = replicate(input, b, &ad);
     let mut ot_shape = [0; 3];
-    let mut times = StepTimes::default();
-    let mut candidates = 0;
-    for step in 0..=runs {
-        let t = Instant::now();
-        let before = readback::on_this_thread();
-        let replay = SamplingReplay { seed: step as u64, ..Default::default() };
-        let out = model.forward(batch.clone(), &Candidates::Predicted, &replay);
-        candidates = out.sampling.b_idx.len();
-        let [_, m1, n1] = out.fine_log_assign.dims();
-        ot_shape = [candidates, m1 - 1, n1 - 1];
-        let loss = out.fine_log_assign.mean();
-        let _ = readback::scalar(loss.clone());
-        let t_fwd = t.elapsed().as_secs_f64();
-        let grads = GradientsParams::from_grads(loss.backward(), &model);
-        let t_bwd = t.elapsed().as_secs_f64() - t_fwd;
-        model = optim.step(5e-4, model, grads);
-        let total = t.elapsed().as_secs_f64();
-        let reads = readback::on_this_thread() - before;
-        if step == 0 {
-            println!(
-                "warm-up fine step B = {b} (L = {candidates}): forward {t_fwd:.3} s, backward {t_bwd:.3} s, Adam {:.3} s",
-                total - t_fwd - t_bwd
-            );
-        } else {
-            times.push(t_fwd, t_bwd, total, reads);
-        }
-    }
+    let (model, times) =
+        timed_steps(model, 5e-4, runs, &format!("fine step B = {b}"), |m, step| {
+            let replay = SamplingReplay { seed: step as u64, ..Default::default() };
+            let out = m.forward(batch.clone(), &Candidates::Predicted, &replay);
+            let [_, m1, n1] = out.fine_log_assign.dims();
+            ot_shape = [out.sampling.b_idx.len(), m1 - 1, n1 - 1];
+            out.fine_log_assign.mean()
+        });
+    let candidates = ot_shape[0];
     times.report(&format!("fine training step B = {b} (L = {candidates})"), b);
     println!("peak RSS after the fine step: {:.0} MiB", peak_rss_mib());
     fine_train_breakdown(&model, &batch);
@@ -535,11 +551,9 @@ fn bench_train(
         train_breakdown(config, input, device, train_batches[0]);
     }
     // coarse training step as the trainer runs it (spec §4.1): forward, backward, Adam with
-    // L2 decay 1e-6 and value clipping 1.0; one untimed step first so the allocator is warm.
+    // L2 decay 1e-6 and value clipping 1.0
     let ad = device.clone().autodiff();
     for &b in train_batches {
-        let mut coarse = config.coarse.clone().init(&ad);
-        let mut optim = adam();
         let rep = |t: Tensor<3>| Tensor::cat(vec![t; b], 0);
         let x = &input.coarse;
         let batch = CoarseInput {
@@ -549,29 +563,11 @@ fn bench_train(
             pt2node: Tensor::cat(vec![x.pt2node.clone(); b], 0).autodiff(),
             node2proxy: Tensor::cat(vec![x.node2proxy.clone(); b], 0).autodiff(),
         };
-        let mut times = StepTimes::default();
-        for step in 0..=runs {
-            let t = Instant::now();
-            let before = readback::on_this_thread();
-            let out = coarse.forward(batch.clone());
-            let loss = out.log_assign.mean();
-            // the trainer reads every step's loss (logging, the non-finite check)
-            let _ = readback::scalar(loss.clone());
-            let t_fwd = t.elapsed().as_secs_f64();
-            let grads = GradientsParams::from_grads(loss.backward(), &coarse);
-            let t_bwd = t.elapsed().as_secs_f64() - t_fwd;
-            coarse = optim.step(1e-3, coarse, grads);
-            let total = t.elapsed().as_secs_f64();
-            let reads = readback::on_this_thread() - before;
-            if step == 0 {
-                println!(
-                    "warm-up step B = {b}: forward {t_fwd:.3} s, backward {t_bwd:.3} s, Adam {:.3} s",
-                    total - t_fwd - t_bwd
-                );
-            } else {
-                times.push(t_fwd, t_bwd, total, reads);
-            }
-        }
+        let coarse = config.coarse.clone().init(&ad);
+        let what = format!("step B = {b}");
+        let (_, times) = timed_steps(coarse, 1e-3, runs, &what, |m, _| {
+            m.forward(batch.clone()).log_assign.mean()
+        });
         times.report(&format!("coarse training step B = {b}"), b);
         println!("peak RSS after B = {b}: {:.0} MiB", peak_rss_mib());
     }

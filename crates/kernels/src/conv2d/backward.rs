@@ -14,6 +14,7 @@ use burn_dispatch::backends::autodiff::ops::{Backward, Ops, OpsKind};
 use burn_dispatch::backends::flex::FlexTensor;
 
 use super::host::{self, Geometry};
+use crate::target::Target;
 use burn_backend::AutodiffBackend;
 
 use crate::flex::{
@@ -113,8 +114,9 @@ fn conv2d_supported(x: &Tensor<4>, weight: &Tensor<4>, options: &ConvOptions<2>)
     options.groups == 1 && options.dilation == [1, 1] && h + pt + pb >= kh && w + pl + pr >= kw
 }
 
-/// `conv2d(x, weight, bias)` on flex autodiff with the host kernel and [`Conv2dBackward`];
-/// `None` when the options are not supported.
+/// `conv2d(x, weight, bias)` on the host kernel: under flex autodiff (where the weight is) with
+/// [`Conv2dBackward`], or the plain forward on a flex device; `None` when the options or the
+/// device are not supported (ndarray, a GPU).
 ///
 /// # Shapes
 /// - `x`: `[B, Cin, H, W]`, `weight`: `[Cout, Cin, kh, kw]`, `bias`: `[Cout]`
@@ -128,6 +130,21 @@ pub(super) fn conv2d(
     if !conv2d_supported(x, weight, options) {
         return None;
     }
+    // a trainable layer on a frozen network's output: the weight decides (Burn's own conv
+    // lifts the input to the weight's autodiff backend the same way)
+    match Target::of(&weight.device()) {
+        Target::FlexAutodiff => Some(conv2d_autodiff(x, weight, bias, options)),
+        Target::HostInference => conv2d_inference(x, weight, bias, options),
+        Target::Elsewhere => None,
+    }
+}
+
+fn conv2d_autodiff(
+    x: &Tensor<4>,
+    weight: &Tensor<4>,
+    bias: &Tensor<1>,
+    options: &ConvOptions<2>,
+) -> Tensor<4> {
     // an input without autodiff (a frozen network's output) becomes an untracked leaf
     let x = match x.clone().try_into_primitive::<FlexAd>() {
         Ok(x) => x,
@@ -149,20 +166,16 @@ pub(super) fn conv2d(
         }
         OpsKind::UnTracked(prep) => prep.finish(forward(&x, &weight, &bias)),
     };
-    Some(from_ad(out))
+    from_ad(out)
 }
 
-/// `conv2d(x, weight, bias)` on a flex device without autodiff (the host forward); `None` when
-/// the options are not supported or the tensors are not flex's (ndarray).
-pub(super) fn conv2d_inference(
+/// The plain forward on flex tensors; `None` for another CPU backend's (ndarray).
+fn conv2d_inference(
     x: &Tensor<4>,
     weight: &Tensor<4>,
     bias: &Tensor<1>,
     options: &ConvOptions<2>,
 ) -> Option<Tensor<4>> {
-    if !conv2d_supported(x, weight, options) {
-        return None;
-    }
     let x = x.clone().try_into_primitive::<Flex>().ok()?;
     let w = weight.clone().try_into_primitive::<Flex>().ok()?;
     let b = bias.clone().try_into_primitive::<Flex>().ok()?;

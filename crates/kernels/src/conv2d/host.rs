@@ -228,6 +228,9 @@ pub(super) fn backward(
     let p_in = h * w;
     let mut dx = want_x.then(|| vec![0f32; batch * cin * p_in]);
     let mut dw_rows: Option<Tensor<2>> = None;
+    // the channels-last input and its im2col tiles are rebuilt here rather than kept from the
+    // forward: kept, they would hold 9·Cin floats a pixel (189 MB for one 64-channel
+    // convolution at 160 × 512) from the forward to the backward
     for b in 0..batch {
         let g_b = grad.clone().narrow(0, b * cout, cout); // [Cout, P_out]
         let x_last =

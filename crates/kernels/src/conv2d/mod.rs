@@ -30,22 +30,8 @@ pub fn conv2d(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
             conv.dilation,
             conv.groups,
         );
-        // a trainable layer on a frozen network's output: the weight decides (Burn's own
-        // conv lifts the input to the weight's autodiff backend the same way)
-        match crate::target::Target::of(&conv.weight.device()) {
-            crate::target::Target::FlexAutodiff => {
-                if let Some(y) = backward::conv2d(&x, &conv.weight.val(), &bias.val(), &options) {
-                    return y;
-                }
-            }
-            crate::target::Target::HostInference => {
-                if let Some(y) =
-                    backward::conv2d_inference(&x, &conv.weight.val(), &bias.val(), &options)
-                {
-                    return y;
-                }
-            }
-            crate::target::Target::Elsewhere => {}
+        if let Some(y) = backward::conv2d(&x, &conv.weight.val(), &bias.val(), &options) {
+            return y;
         }
     }
     conv.forward(x)
@@ -183,6 +169,6 @@ mod tests {
             Tensor::<4>::zeros([3, 2, 7, 7], &plain),
             Tensor::<1>::zeros([3], &plain),
         );
-        assert!(backward::conv2d_inference(&x, &big, &bias, &none).is_none());
+        assert!(backward::conv2d(&x, &big, &bias, &none).is_none());
     }
 }
