@@ -9,7 +9,7 @@
 //! |---|---|---|
 //! | [`attention()`] | explicit softmax · V (training), Burn's fused op (inference) | host loop (CPU inference); the same with the dropout fused in + backward (flex autodiff) |
 //! | [`mlp_gelu()`] | Burn's linears and GELU | fused, chunked host GEMMs (CPU inference); the same with both dropouts + backward (flex autodiff) |
-//! | [`log_optimal_transport()`] | log-domain Sinkhorn on tensors | exp-domain f64 host loop (CPU inference); the same keeping its scalings + backward (flex autodiff) |
+//! | [`log_optimal_transport()`] | log-domain Sinkhorn on tensors | exp-domain f64 host loop, log-domain f64 for scores beyond its range (CPU inference); the same keeping its scalings or potentials + backward (flex autodiff) |
 //! | [`batch_norm_train()`] | Burn's `batch_norm_train` | host forward + backward (flex autodiff) |
 //! | [`conv2d()`] | `Conv2d::forward` | tiled im2col × GEMM forward, input and weight gradient (flex, with and without autodiff) |
 //! | [`group_softmax_sum()`] | gathers and scatters | fused host op + backward (flex) |

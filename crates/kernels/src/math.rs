@@ -1,5 +1,5 @@
-//! Scalar building blocks of the host loops: a branch-free exp that vectorises, and a
-//! lane-split reduction.
+//! Scalar building blocks of the host loops: branch-free exps that vectorise (f32 and f64),
+//! and a lane-split reduction.
 
 /// `e^x` for x ≤ 0 (clamped below at −87, where it is below f32's normal range): 2^n · p(r)
 /// with a degree-6 polynomial on |r| ≤ ln2/2 (relative error ~2e-7). NaN stays NaN.
@@ -19,6 +19,48 @@ pub(crate) fn exp_non_positive(x: f32) -> f32 {
                 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
     let scale = f32::from_bits((((n as i32) + 127) as u32) << 23);
     p * scale
+}
+
+/// `e^x` in f64 for the log-domain Sinkhorn (arguments ≲ 0: log-plan entries), branch-free
+/// so that it vectorises: 2^n · p(r) with the degree-12 Taylor polynomial on |r| ≤ ln2/2
+/// (truncation ~2e-16 relative). Below −708 (under f64's normal range) it is 0, so −1e6-masked
+/// entries carry no mass; above 709 it is inf. NaN stays NaN.
+#[inline(always)]
+pub(crate) fn exp_f64(x: f64) -> f64 {
+    // fdlibm's split of ln 2: n·LN2_HI is exact for |n| < 2^11
+    const LN2_HI: f64 = f64::from_bits(0x3FE6_2E42_FEE0_0000);
+    const LN2_LO: f64 = f64::from_bits(0x3DEA_39EF_3579_3C76);
+    // round to nearest by the 1.5·2^52 trick (no libm call, vectorises)
+    const ROUND: f64 = 6_755_399_441_055_744.0;
+    // `clamp` keeps NaN (`max` / `min` would turn it into a bound)
+    let xc = x.clamp(-708.0, 709.0);
+    let n = (xc * std::f64::consts::LOG2_E + ROUND) - ROUND;
+    let r = xc - n * LN2_HI - n * LN2_LO;
+    // 1/k! for k = 12 down to 0, for Horner's scheme
+    const COEFFS: [f64; 13] = [
+        1.0 / 479_001_600.0,
+        1.0 / 39_916_800.0,
+        1.0 / 3_628_800.0,
+        1.0 / 362_880.0,
+        1.0 / 40_320.0,
+        1.0 / 5_040.0,
+        1.0 / 720.0,
+        1.0 / 120.0,
+        1.0 / 24.0,
+        1.0 / 6.0,
+        0.5,
+        1.0,
+        1.0,
+    ];
+    let p = COEFFS[1..].iter().fold(COEFFS[0], |p, &c| p * r + c);
+    let scale = f64::from_bits((((n as i64) + 1023) as u64) << 52);
+    if x < -708.0 {
+        0.0
+    } else if x > 709.0 {
+        f64::INFINITY
+    } else {
+        p * scale
+    }
 }
 
 /// A reduction `fold(init, f(acc, a_i, b_i))` in 16 independent lanes (so it vectorises),
@@ -43,4 +85,28 @@ pub(crate) fn lanes(
         }
     }
     acc.into_iter().fold(tail, merge)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Against std's correctly rounded-ish `exp`: the polynomial's truncation and the
+    /// reduction's rounding stay within a few ulps.
+    const EXP_F64_REL_TOL: f64 = 1e-15;
+
+    #[test]
+    fn exp_f64_matches_std_over_its_range() {
+        for i in 0..=200_000 {
+            let x = -708.0 + 709.0 * 2.0 * f64::from(i) / 200_000.0 - 0.5 * f64::from(i % 7);
+            let x = x.clamp(-708.0, 709.0);
+            let (ours, std) = (exp_f64(x), x.exp());
+            assert!(((ours - std) / std).abs() < EXP_F64_REL_TOL, "x = {x}: {ours} vs {std}");
+        }
+        assert_eq!(exp_f64(-1e6), 0.0);
+        assert_eq!(exp_f64(-708.5), 0.0);
+        assert_eq!(exp_f64(0.0), 1.0);
+        assert_eq!(exp_f64(1e6), f64::INFINITY);
+        assert!(exp_f64(f64::NAN).is_nan());
+    }
 }

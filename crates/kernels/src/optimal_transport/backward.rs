@@ -19,8 +19,9 @@ use multiversion::multiversion;
 use rayon::prelude::*;
 
 use super::host::{dot, marginals};
-use super::train::SinkhornTape;
+use super::train::{ItemTape, SinkhornTape};
 use crate::flex::{contiguous, flex_from_vec, host_f32};
+use crate::math::exp_f64;
 
 /// The autodiff op of [`super::train::log_optimal_transport_train`] (parents: the scores and
 /// the slack score).
@@ -42,17 +43,15 @@ impl Backward<Flex, 2> for LogOtBackward {
         // per item, then summed in item order (rayon's sum would depend on the scheduling)
         let dalpha: Vec<f64> = dscores
             .par_chunks_mut(m * n)
+            .zip(&tape.items)
             .enumerate()
-            .map(|(item, ds)| {
-                let c = item * m1 * n1..(item + 1) * m1 * n1;
-                backward_item(
-                    &g[c.clone()],
-                    &tape.k[c],
-                    &tape.a[item * iters * m1..(item + 1) * iters * m1],
-                    &tape.b[item * (iters + 1) * n1..(item + 1) * (iters + 1) * n1],
-                    ([m, n, iters], marginals),
-                    ds,
-                )
+            .map(|(item, (ds, item_tape))| {
+                let g = &g[item * m1 * n1..(item + 1) * m1 * n1];
+                let dims = ([m, n, iters], marginals);
+                match item_tape {
+                    ItemTape::Scaled { k, a, b } => backward_item(g, k, a, b, dims, ds),
+                    ItemTape::Log { c, u, v } => backward_item_log(g, c, u, v, dims, ds),
+                }
             })
             .collect();
         let dalpha: f64 = dalpha.into_iter().sum();
@@ -115,6 +114,76 @@ fn backward_item(
     for i in 0..m1 {
         for j in 0..n1 {
             let d = f64::from(g[i * n1 + j]) - k[i * n1 + j] * acc[i * n1 + j];
+            if i < m && j < n {
+                ds[i * n + j] = d as f32;
+            } else {
+                dalpha += d;
+            }
+        }
+    }
+    dalpha
+}
+
+/// [`backward_item`] for an item of [`super::host::forward_item_log`]: `Q_ij = e^(C_ij + u^t_i +
+/// v^t_j) / ν_j` and `R_ij = e^(C_ij + u^t_i + v^{t−1}_j) / μ_i` from the couplings and the
+/// potentials (both plan entries, ≤ 1, whatever the scores' span), accumulated into `dC`
+/// every iteration.
+#[multiversion(targets("x86_64+avx512f+avx2+fma", "x86_64+avx2+fma", "aarch64+neon"))]
+fn backward_item_log(
+    g: &[f32],
+    c: &[f64],
+    u: &[f64],
+    v: &[f64],
+    ([m, n, iters], ([mu, mu_bin], [nu, nu_bin])): ([usize; 3], ([f64; 2], [f64; 2])),
+    ds: &mut [f32],
+) -> f64 {
+    let (m1, n1) = (m + 1, n + 1);
+    let mut gu = vec![0f64; m1];
+    let mut gv = vec![0f64; n1];
+    for (i, row) in g.chunks_exact(n1).enumerate() {
+        for (j, &x) in row.iter().enumerate() {
+            gu[i] += f64::from(x);
+            gv[j] += f64::from(x);
+        }
+    }
+    let mut acc = vec![0f64; m1 * n1];
+    let mut q = vec![0f64; n1];
+    let mut rtg = vec![0f64; n1];
+    // v^t_j − ln ν_j, so that `Q` is one exp
+    let mut v_t_nu = vec![0f64; n1];
+    for t in (1..=iters).rev() {
+        let u_t = &u[(t - 1) * m1..t * m1];
+        let (v_prev, v_t) = (&v[(t - 1) * n1..t * n1], &v[t * n1..(t + 1) * n1]);
+        for (j, x) in v_t_nu.iter_mut().enumerate() {
+            *x = v_t[j] - if j < n { nu } else { nu_bin }.ln();
+        }
+        rtg.fill(0.0);
+        for (i, &ui) in u_t.iter().enumerate() {
+            let row = &c[i * n1..(i + 1) * n1];
+            let mut q_gv = 0f64;
+            for j in 0..n1 {
+                q[j] = exp_f64(row[j] + ui + v_t_nu[j]);
+                q_gv += q[j] * gv[j];
+            }
+            // g_u of u^t: the output's (last iteration only) minus Q·g_v
+            let gu_i = gu[i] - q_gv;
+            let shift = ui - if i < m { mu } else { mu_bin }.ln();
+            let acc_row = &mut acc[i * n1..(i + 1) * n1];
+            for j in 0..n1 {
+                let r = exp_f64(row[j] + shift + v_prev[j]) * gu_i;
+                rtg[j] += r;
+                acc_row[j] += q[j] * gv[j] + r;
+            }
+        }
+        for (gvj, &x) in gv.iter_mut().zip(&rtg) {
+            *gvj = -x;
+        }
+        gu.fill(0.0);
+    }
+    let mut dalpha = 0f64;
+    for i in 0..m1 {
+        for j in 0..n1 {
+            let d = f64::from(g[i * n1 + j]) - acc[i * n1 + j];
             if i < m && j < n {
                 ds[i * n + j] = d as f32;
             } else {

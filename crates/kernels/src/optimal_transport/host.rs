@@ -1,16 +1,20 @@
 //! The host kernel: the same alternating scalings in the exp domain, in f64 (~15× faster than
-//! 200 tensor log-sum-exps at the coarse and fine sizes).
+//! 200 tensor log-sum-exps at the coarse and fine sizes), and, for an item whose scores span
+//! beyond that range, the log-domain iterations in f64 ([`forward_item_log`]).
 
 use burn::prelude::*;
 use multiversion::multiversion;
 use rayon::prelude::*;
 
+use crate::math::exp_f64;
+
 /// The host (f64, exp-domain) version of [`super::log_optimal_transport`]: the same alternating
 /// row/column scaling with `a = e^u`, `b = e^v` on `K = exp(C − max C)` ([`forward_item`]),
 /// and the output formed from C as `C + u + v − norm` (so −1e6-masked entries stay ≈ −1e6 as
-/// in the log-domain code). Returns `None` if a scaling leaves `[1e-150, 1e150]` (scores
-/// spanning more than ~300), in which case the caller uses the log-domain tensor version. No
-/// gradient.
+/// in the log-domain code). An item whose scalings leave `[1e-150, 1e150]` (scores spanning
+/// more than ~300) runs the log-domain iterations instead ([`forward_item_log`]). Returns
+/// `None` if that fails too (non-finite scores), in which case the caller uses the log-domain
+/// tensor version, which propagates them. No gradient.
 ///
 /// # Shapes
 /// - `scores`: `[B, m, n]`, `alpha`: `[1]`
@@ -36,6 +40,7 @@ pub fn log_optimal_transport_host(
         let (mut k, mut a, mut bb) =
             (vec![0f64; m1 * n1], vec![0f64; iters * m1], vec![0f64; (iters + 1) * n1]);
         forward_item(src, alpha, [m, n, iters], &mut k, &mut a, &mut bb, out)
+            || forward_item_log(src, alpha, [m, n, iters], &mut k, &mut a, &mut bb, out)
     });
     if !ok.all(|x| x) {
         return None;
@@ -118,6 +123,118 @@ pub(super) fn forward_item(
     for i in 0..m1 {
         for j in 0..n1 {
             out[i * n1 + j] = (c(i, j) - shift + la[i] + lb[j] + log_total) as f32;
+        }
+    }
+    true
+}
+
+/// A log-domain sum `Σ_j e^(x_j)` computed as `e^h · Σ_j e^(x_j − h)` is trusted only while
+/// `Σ_j e^(x_j − h)` stays in `[1/SUM_LIMIT, SUM_LIMIT]` (far from f64's underflow, where its
+/// relative precision would go); outside, it is recomputed with `h` the exact maximum.
+const SUM_LIMIT: f64 = 1e250;
+
+/// `ln Σ_j e^(x_j)` of `x = row + shift` (`shift` per entry), with the guess `h` for the
+/// result's scale: one exp per entry when the guess holds, the exact maximum otherwise.
+#[inline(always)]
+fn lse_row(row: &[f64], shift: &[f64], h: f64) -> f64 {
+    let sum = lse_sum(row, shift, h);
+    if sum > 1.0 / SUM_LIMIT && sum < SUM_LIMIT {
+        return h + sum.ln();
+    }
+    let h = row.iter().zip(shift).map(|(c, s)| c + s).fold(f64::NEG_INFINITY, f64::max);
+    h + lse_sum(row, shift, h).ln()
+}
+
+/// `Σ_j e^(row_j + shift_j − h)` in eight independent lanes (so it vectorises).
+#[inline(always)]
+fn lse_sum(row: &[f64], shift: &[f64], h: f64) -> f64 {
+    const LANES: usize = 8;
+    let mut acc = [0f64; LANES];
+    let (cr, cs) = (row.chunks_exact(LANES), shift.chunks_exact(LANES));
+    let tail: f64 =
+        cr.remainder().iter().zip(cs.remainder()).map(|(c, s)| exp_f64(c + s - h)).sum();
+    for (r, s) in cr.zip(cs) {
+        for l in 0..LANES {
+            acc[l] += exp_f64(r[l] + s[l] - h);
+        }
+    }
+    acc.iter().sum::<f64>() + tail
+}
+
+/// One item's forward in the log domain, for scores whose scalings leave the exp domain's
+/// range: `c` (`[m+1, n+1]`, the couplings with the dustbins), `u` (`[T, m+1]`) and `v`
+/// (`[T+1, n+1]`, `v^0 = 0`) the potentials of every iteration, `u^t_i = ln μ_i − LSE_j(C_ij +
+/// v^{t−1}_j)`, `v^t_j = ln ν_j − LSE_i(C_ij + u^t_i)`, and `out = C + u^T + v^T + ln(m+n)`
+/// (the same as [`forward_item`]'s, `u = ln a − s`, `v = ln b`). Each log-sum-exp is scaled by
+/// the previous iteration's potential, under which every entry is a plan entry (≤ 1), so it
+/// costs one exp per entry. False when a potential is not finite (NaN or ±inf scores).
+#[multiversion(targets("x86_64+avx512f+avx2+fma", "x86_64+avx2+fma", "aarch64+neon"))]
+pub(super) fn forward_item_log(
+    src: &[f32],
+    alpha: f64,
+    [m, n, iters]: [usize; 3],
+    c: &mut [f64],
+    u: &mut [f64],
+    v: &mut [f64],
+    out: &mut [f32],
+) -> bool {
+    let (m1, n1) = (m + 1, n + 1);
+    let ([mu, mu_bin], [nu, nu_bin]) = marginals(m, n);
+    let (ln_mu, ln_nu) = (
+        |i: usize| if i < m { mu } else { mu_bin }.ln(),
+        |j: usize| if j < n { nu } else { nu_bin }.ln(),
+    );
+    for (r, cv) in c.iter_mut().enumerate() {
+        let (i, j) = (r / n1, r % n1);
+        *cv = if i < m && j < n { f64::from(src[i * n + j]) } else { alpha };
+    }
+    v[..n1].fill(0.0);
+    let mut col_sum = vec![0f64; n1];
+    for t in 0..iters {
+        let (done, rest) = u.split_at_mut(t * m1);
+        let u_t = &mut rest[..m1];
+        let v_prev = &v[t * n1..(t + 1) * n1];
+        for (i, ui) in u_t.iter_mut().enumerate() {
+            let row = &c[i * n1..(i + 1) * n1];
+            // the previous potential scales the sum; none at the first iteration: the max
+            let h = if t == 0 {
+                row.iter().zip(v_prev).map(|(c, s)| c + s).fold(f64::NEG_INFINITY, f64::max)
+            } else {
+                -done[(t - 1) * m1 + i]
+            };
+            *ui = ln_mu(i) - lse_row(row, v_prev, h);
+        }
+        // columns: Σ_i e^(C_ij + u_i + v^{t−1}_j), every entry a plan entry of the row update
+        col_sum.fill(0.0);
+        for (i, &ui) in u_t.iter().enumerate() {
+            let row = &c[i * n1..(i + 1) * n1];
+            for ((s, &cv), &vj) in col_sum.iter_mut().zip(row).zip(v_prev) {
+                *s += exp_f64(cv + ui + vj);
+            }
+        }
+        let (prev, next) = v.split_at_mut((t + 1) * n1);
+        let v_prev = &prev[t * n1..];
+        for (j, vj) in next[..n1].iter_mut().enumerate() {
+            let sum = col_sum[j];
+            let lse = if sum > 1.0 / SUM_LIMIT && sum < SUM_LIMIT {
+                sum.ln() - v_prev[j]
+            } else {
+                // a column whose mass the scaling lost: its exact maximum, strided
+                let x = |i: usize| c[i * n1 + j] + u_t[i];
+                let h = (0..m1).map(x).fold(f64::NEG_INFINITY, f64::max);
+                h + (0..m1).map(|i| exp_f64(x(i) - h)).sum::<f64>().ln()
+            };
+            *vj = ln_nu(j) - lse;
+        }
+    }
+    if !u.iter().chain(v.iter()).all(|p| p.is_finite()) {
+        return false;
+    }
+    let log_total = ((m + n) as f64).ln();
+    let (u_last, v_last) = (&u[(iters - 1) * m1..], &v[iters * n1..]);
+    for i in 0..m1 {
+        for j in 0..n1 {
+            out[i * n1 + j] = (c[i * n1 + j] + u_last[i] + v_last[j] + log_total) as f32;
         }
     }
     true

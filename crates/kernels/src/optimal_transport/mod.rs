@@ -3,9 +3,11 @@
 //!
 //! - [`reference`]: log-domain Sinkhorn on tensors (training, and devices without a host
 //!   kernel);
-//! - [`host`]: exp-domain iterations in f64 for inference on a CPU device;
-//! - `train` + `backward` (flex autodiff): the same iterations, their scalings kept, and a
-//!   hand-written backward pass that replays them in reverse.
+//! - [`host`]: exp-domain iterations in f64 for inference on a CPU device, log-domain ones
+//!   (f64, one exp per entry and half-iteration) for an item whose scores span beyond the
+//!   scalings' range;
+//! - `train` + `backward` (flex autodiff): the same iterations, their scalings or potentials
+//!   kept, and a hand-written backward pass that replays them in reverse.
 
 #[cfg(feature = "flex")]
 mod backward;
@@ -73,6 +75,20 @@ mod tests {
         }
     }
 
+    #[cfg(feature = "host")]
+    #[test]
+    fn host_kernel_runs_scores_beyond_the_scalings_range_in_the_log_domain() {
+        use super::reference::log_optimal_transport_tensor;
+        let device = Device::flex();
+        let scores = Tensor::<3>::random([2, 7, 10], Distribution::Normal(0.0, 400.0), &device);
+        let alpha = Tensor::<1>::from_floats([2.0], &device);
+        let host = host::log_optimal_transport_host(scores.clone(), alpha.clone(), 40).unwrap();
+        let tensor = log_optimal_transport_tensor(scores, alpha, 40);
+        host.exp()
+            .into_data()
+            .assert_approx_eq::<f32>(&tensor.exp().into_data(), Tolerance::absolute(1e-3));
+    }
+
     /// The kernel's f64 iterations against the reference's f32 log-sum-exps: the gradient
     /// after 50 iterations of the reference carries ~1e-6 relative rounding per iteration.
     #[cfg(feature = "flex")]
@@ -117,23 +133,81 @@ mod tests {
         }
     }
 
+    /// The log-domain and exp-domain iterations, both f64, where both run: they differ by the
+    /// rounding of their sums only.
+    #[cfg(feature = "flex")]
+    const DOMAINS_TOL: f32 = 1e-6;
+
     #[cfg(feature = "flex")]
     #[test]
-    fn training_dispatch_falls_back_to_the_reference_outside_the_kernel_s_range() {
+    fn log_domain_iterations_match_the_scaled_ones_in_values_and_gradients() {
+        use crate::testing::rel_diff;
+        let device = Device::flex().autodiff();
+        let [b, m, n] = [3, 11, 7];
+        for iters in [1, 4, 60] {
+            let scores = masked_scores(&device, [b, m, n], 4.0);
+            let alpha = Tensor::<1>::from_floats([0.8], &device).require_grad();
+            let scaled = train::train_in(&scores, &alpha, iters, train::Domain::ScaledFirst)
+                .expect("in the scalings' range");
+            let log = train::train_in(&scores, &alpha, iters, train::Domain::Log).unwrap();
+            log.clone().into_data().assert_approx_eq::<f32>(
+                &scaled.clone().into_data(),
+                Tolerance::absolute(1e-4).set_relative(1e-6),
+            );
+            let w = Tensor::<3>::random([b, m + 1, n + 1], Distribution::Default, &device);
+            let g_log = (log * w.clone()).sum().backward();
+            let g_scaled = (scaled * w).sum().backward();
+            let (ds, ds_scaled) = (scores.grad(&g_log).unwrap(), scores.grad(&g_scaled).unwrap());
+            assert!(rel_diff(ds, ds_scaled) < DOMAINS_TOL, "{iters} iterations: scores");
+            let (da, da_scaled) = (alpha.grad(&g_log).unwrap(), alpha.grad(&g_scaled).unwrap());
+            assert!(rel_diff(da, da_scaled) < DOMAINS_TOL, "{iters} iterations: slack");
+        }
+    }
+
+    /// The reference's f32 log-sum-exps on scores of magnitude ~1000: each carries ~1e-4
+    /// absolute rounding (f32's resolution there), which the softmaxes of its backward scale.
+    #[cfg(feature = "flex")]
+    const WIDE_SPAN_TOL: f32 = 2e-3;
+
+    #[cfg(feature = "flex")]
+    #[test]
+    fn scores_beyond_the_scalings_range_run_the_log_domain_and_match_the_reference() {
         use super::reference::log_optimal_transport_tensor;
         use crate::testing::rel_diff;
         let device = Device::flex().autodiff();
-        // one score 1000 above the rest: every other row's scaling overflows in the exp domain
+        // a span of thousands: the exp-domain scalings would overflow in most rows
+        let [b, m, n] = [2, 9, 8];
+        let scores = masked_scores(&device, [b, m, n], 400.0);
+        let alpha = Tensor::<1>::from_floats([0.5], &device).require_grad();
+        let iters = 30;
+        let ours = log_optimal_transport(scores.clone(), alpha.clone(), iters);
+        let forced = train::train_in(&scores, &alpha, iters, train::Domain::Log).unwrap();
+        assert_eq!(rel_diff(ours.clone(), forced), 0.0, "every item in the log domain");
+        let reference = log_optimal_transport_tensor(scores.clone(), alpha.clone(), iters);
+        let (p, p_ref) = (ours.clone().exp(), reference.clone().exp());
+        p.into_data().assert_approx_eq::<f32>(&p_ref.into_data(), Tolerance::absolute(1e-3));
+        let w = Tensor::<3>::random([b, m + 1, n + 1], Distribution::Default, &device);
+        let (g, g_ref) = ((ours * w.clone()).sum().backward(), (reference * w).sum().backward());
+        let (ds, ds_ref) = (scores.grad(&g).unwrap(), scores.grad(&g_ref).unwrap());
+        assert!(rel_diff(ds, ds_ref) < WIDE_SPAN_TOL, "scores");
+        let (da, da_ref) = (alpha.grad(&g).unwrap(), alpha.grad(&g_ref).unwrap());
+        assert!(rel_diff(da, da_ref) < WIDE_SPAN_TOL, "slack");
+    }
+
+    #[cfg(feature = "flex")]
+    #[test]
+    fn training_dispatch_falls_back_to_the_reference_for_non_finite_scores() {
+        use super::reference::log_optimal_transport_tensor;
+        let device = Device::flex().autodiff();
         let scores = Tensor::<3>::zeros([1, 4, 3], &device)
-            .slice_assign([0..1, 0..1, 0..1], Tensor::<3>::full([1, 1, 1], 1000.0, &device))
+            .slice_assign([0..1, 1..2, 2..3], Tensor::<3>::full([1, 1, 1], f32::NAN, &device))
             .require_grad();
         let alpha = Tensor::<1>::from_floats([0.5], &device).require_grad();
         assert!(train::log_optimal_transport_train(&scores, &alpha, 10).is_none());
         let dispatched = log_optimal_transport(scores.clone(), alpha.clone(), 10);
-        let reference = log_optimal_transport_tensor(scores.clone(), alpha.clone(), 10);
-        assert_eq!(rel_diff(dispatched.clone(), reference.clone()), 0.0, "the same composition");
-        let (g, g_ref) = (dispatched.sum().backward(), reference.sum().backward());
-        assert_eq!(rel_diff(scores.grad(&g).unwrap(), scores.grad(&g_ref).unwrap()), 0.0);
+        let reference = log_optimal_transport_tensor(scores, alpha, 10);
+        let nan = |t: Tensor<3>| t.into_data().iter::<f32>().map(f32::is_nan).collect::<Vec<_>>();
+        assert_eq!(nan(dispatched), nan(reference), "NaN where the composition puts it");
     }
 
     #[cfg(feature = "flex")]
