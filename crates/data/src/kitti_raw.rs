@@ -111,10 +111,10 @@ pub fn voxel_down_sample(scan: &VelodyneScan, voxel_size: f64) -> VelodyneScan {
         }
     }
     let origin = min.map(|m| m - voxel_size * 0.5);
+    // `v as u64` is `floor(v) as u64` for every v (the cast truncates, and saturates anything
+    // below 0 to 0), without `floor`'s libm call on baseline x86-64
     let cell = |p: &[f32; 3]| -> [u64; 3] {
-        std::array::from_fn(|c| {
-            (((p[c] as f64 - origin[c]) / voxel_size).floor() as u64).min(KEY_MASK)
-        })
+        std::array::from_fn(|c| (((p[c] as f64 - origin[c]) / voxel_size) as u64).min(KEY_MASK))
     };
     // Group by sorting packed voxel keys (21 bits an axis: 2 km at 1 mm voxels) — several times
     // faster than hashing for one scan.
