@@ -15,7 +15,7 @@
 //! | [`group_softmax_sum()`] | gathers and scatters | fused host op + backward (flex) |
 //! | [`neighbour_softmax_sum()`] | softmax · values | fused host op + backward (flex) |
 //! | [`pointwise_conv1d()`] | `Conv1d::forward` | a batched matmul (two-GEMM backward) |
-//! | [`leaky_relu()`] | Burn's `leaky_relu` | `x + (1 − a)·relu(−x)` under autodiff |
+//! | [`leaky_relu()`] | Burn's `leaky_relu` (inference), `x + (1 − a)·relu(−x)` (autodiff) | the composition's values in one host pass, a bit an element kept for a one-pass backward (flex autodiff) |
 //!
 //! Cargo features: without any, every op is its reference (what `cfi2p-model` builds with on
 //! its own); `host` adds the CPU-inference kernels, `flex` the flex training kernels (it
