@@ -132,12 +132,15 @@ fn main() {
 
     let config = FineI2PConfig::new();
     let mut model = config.init(&device);
-    let weights = fixtures
-        .as_ref()
-        .map(|dir| StateDict::from_safetensors(dir.join("weights.safetensors")).expect("weights"));
+    // the fixture's weights are read where a model is loaded and dropped after: a second copy
+    // of them (34 MB) held through the eval would count in its peak RSS, where a process that
+    // evaluates a checkpoint holds one
+    let weights_path = fixtures.as_ref().map(|dir| dir.join("weights.safetensors"));
+    let read_weights =
+        || weights_path.as_ref().map(|p| StateDict::from_safetensors(p).expect("weights"));
     let (input, source) = match &fixtures {
         Some(dir) => {
-            load_state_dict(&mut model, weights.as_ref().unwrap(), true).expect("load");
+            load_state_dict(&mut model, &read_weights().unwrap(), true).expect("load");
             let s = StateDict::from_safetensors(dir.join("sample.safetensors")).expect("sample");
             let node = s.float::<2>("node", &device).unwrap().unsqueeze_dim(0);
             let input = FineInput {
@@ -188,7 +191,7 @@ fn main() {
         bench_train(&config, &input, &device, &train_batches, runs);
         let fine_batch: usize = arg("--fine-batch").map_or(3, |b| b.parse().expect("fine batch"));
         if fine_batch > 0 {
-            bench_fine_train(&config, &input, weights.as_ref(), &device, fine_batch, runs);
+            bench_fine_train(&config, &input, read_weights().as_ref(), &device, fine_batch, runs);
         }
     }
     if only.as_deref() == Some("loader") || only.is_none() {
