@@ -48,7 +48,7 @@ impl Backward<Flex, 1> for LeakyReluBackward {
             |(c, (dst, src))| {
                 let words = &tape.mask[c * CHUNK / 64..];
                 for (i, (d, &gv)) in dst.iter_mut().zip(src).enumerate() {
-                    let passed = words[i / 64] >> (i % 64) & 1 == 1;
+                    let passed = (words[i / 64] >> (i % 64)) & 1 == 1;
                     *d = if passed { gv + -(gv * s) } else { gv };
                 }
             },

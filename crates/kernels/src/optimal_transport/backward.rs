@@ -76,14 +76,7 @@ fn backward_item(
     ds: &mut [f32],
 ) -> f64 {
     let (m1, n1) = (m + 1, n + 1);
-    let mut gu = vec![0f64; m1];
-    let mut gv = vec![0f64; n1];
-    for (i, row) in g.chunks_exact(n1).enumerate() {
-        for (j, &v) in row.iter().enumerate() {
-            gu[i] += f64::from(v);
-            gv[j] += f64::from(v);
-        }
-    }
+    let (mut gu, mut gv) = output_sums(g, [m1, n1]);
     let mut acc = vec![0f64; m1 * n1];
     let mut beta = vec![0f64; n1];
     let mut kta = vec![0f64; n1];
@@ -110,18 +103,11 @@ fn backward_item(
         }
         gu.fill(0.0);
     }
-    let mut dalpha = 0f64;
-    for i in 0..m1 {
-        for j in 0..n1 {
-            let d = f64::from(g[i * n1 + j]) - k[i * n1 + j] * acc[i * n1 + j];
-            if i < m && j < n {
-                ds[i * n + j] = d as f32;
-            } else {
-                dalpha += d;
-            }
-        }
+    // the products were accumulated without K: apply it once
+    for (x, &kv) in acc.iter_mut().zip(k) {
+        *x *= kv;
     }
-    dalpha
+    write_gradients(g, &acc, [m, n], ds)
 }
 
 /// [`backward_item`] for an item of [`super::host::forward_item_log`]: `Q_ij = e^(C_ij + u^t_i +
@@ -138,14 +124,7 @@ fn backward_item_log(
     ds: &mut [f32],
 ) -> f64 {
     let (m1, n1) = (m + 1, n + 1);
-    let mut gu = vec![0f64; m1];
-    let mut gv = vec![0f64; n1];
-    for (i, row) in g.chunks_exact(n1).enumerate() {
-        for (j, &x) in row.iter().enumerate() {
-            gu[i] += f64::from(x);
-            gv[j] += f64::from(x);
-        }
-    }
+    let (mut gu, mut gv) = output_sums(g, [m1, n1]);
     let mut acc = vec![0f64; m1 * n1];
     let mut q = vec![0f64; n1];
     let mut rtg = vec![0f64; n1];
@@ -180,10 +159,33 @@ fn backward_item_log(
         }
         gu.fill(0.0);
     }
+    write_gradients(g, &acc, [m, n], ds)
+}
+
+/// `g_u = Σ_j G_ij` and `g_v = Σ_i G_ij` of the output's gradient `G` (`[m+1, n+1]`): where
+/// both backward passes start.
+#[inline(always)]
+fn output_sums(g: &[f32], [m1, n1]: [usize; 2]) -> (Vec<f64>, Vec<f64>) {
+    let mut gu = vec![0f64; m1];
+    let mut gv = vec![0f64; n1];
+    for (i, row) in g.chunks_exact(n1).enumerate() {
+        for (j, &x) in row.iter().enumerate() {
+            gu[i] += f64::from(x);
+            gv[j] += f64::from(x);
+        }
+    }
+    (gu, gv)
+}
+
+/// `dC = G − Σ_t (Q ⊙ g_v + R ⊙ g_u)` (`acc`: the sum): the real entries into `ds`
+/// (`[m, n]`), and the dustbin entries' sum returned (the slack score's gradient).
+#[inline(always)]
+fn write_gradients(g: &[f32], acc: &[f64], [m, n]: [usize; 2], ds: &mut [f32]) -> f64 {
+    let n1 = n + 1;
     let mut dalpha = 0f64;
-    for i in 0..m1 {
-        for j in 0..n1 {
-            let d = f64::from(g[i * n1 + j]) - acc[i * n1 + j];
+    for (i, (g_row, acc_row)) in g.chunks_exact(n1).zip(acc.chunks_exact(n1)).enumerate() {
+        for (j, (&gv, &a)) in g_row.iter().zip(acc_row).enumerate() {
+            let d = f64::from(gv) - a;
             if i < m && j < n {
                 ds[i * n + j] = d as f32;
             } else {

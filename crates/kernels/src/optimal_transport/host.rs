@@ -73,6 +73,13 @@ pub(super) fn dot(x: &[f64], y: &[f64]) -> f64 {
     (acc[0] + acc[1]) + (acc[2] + acc[3]) + tail
 }
 
+/// Entry `(i, j)` of the couplings `[m+1, n+1]`: the score, or the slack score `alpha` in
+/// the dustbin row and column.
+#[inline(always)]
+fn coupling(src: &[f32], alpha: f64, [m, n]: [usize; 2], [i, j]: [usize; 2]) -> f64 {
+    if i < m && j < n { f64::from(src[i * n + j]) } else { alpha }
+}
+
 /// One item's forward: fills `k`, `a` (`[T, m+1]`), `b` (`[T+1, n+1]`) and `out`
 /// (`C − s + ln a^T + ln b^T + ln(m+n)`, the reference's `log((m+n)·P)`); false when a
 /// scaling leaves `[1/LIMIT, LIMIT]` or is not finite.
@@ -88,7 +95,7 @@ pub(super) fn forward_item(
 ) -> bool {
     let (m1, n1) = (m + 1, n + 1);
     let ([mu, mu_bin], [nu, nu_bin]) = marginals(m, n);
-    let c = |i: usize, j: usize| if i < m && j < n { f64::from(src[i * n + j]) } else { alpha };
+    let c = |i: usize, j: usize| coupling(src, alpha, [m, n], [i, j]);
     // NaN is skipped by max and then poisons its scalings, which sends the call to the
     // reference (which propagates it)
     let shift = src.iter().map(|&v| f64::from(v)).fold(alpha, f64::max);
@@ -185,8 +192,7 @@ pub(super) fn forward_item_log(
         |j: usize| if j < n { nu } else { nu_bin }.ln(),
     );
     for (r, cv) in c.iter_mut().enumerate() {
-        let (i, j) = (r / n1, r % n1);
-        *cv = if i < m && j < n { f64::from(src[i * n + j]) } else { alpha };
+        *cv = coupling(src, alpha, [m, n], [r / n1, r % n1]);
     }
     v[..n1].fill(0.0);
     let mut col_sum = vec![0f64; n1];
