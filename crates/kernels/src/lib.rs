@@ -40,6 +40,8 @@ pub mod conv2d;
 mod dropout;
 #[cfg(feature = "flex")]
 mod flex;
+#[cfg(feature = "host")]
+mod gemm;
 pub mod group_softmax_sum;
 pub mod index;
 mod leaky_relu;
@@ -59,7 +61,7 @@ pub use batch_norm::batch_norm_train;
 pub use conv2d::conv2d;
 pub use group_softmax_sum::group_softmax_sum;
 pub use leaky_relu::leaky_relu;
-pub use mlp::mlp_gelu;
+pub use mlp::{mlp_gelu, mlp_gelu_valid};
 pub use neighbour_softmax_sum::neighbour_softmax_sum;
 pub use optimal_transport::log_optimal_transport;
 pub use pointwise_conv1d::pointwise_conv1d;

@@ -5,11 +5,11 @@
 //! device → host reads it made (`cfi2p_kernels::readback`: on a GPU, transfers); then the fine
 //! step's breakdown (each stage's forward, the masked blocks' backward against the whole) and
 //! its OT alone under autodiff at the step's size; then the training loader alone on the KITTI
-//! frames of `shared/data` (samples a second, `--only loader`). Each training step is timed `--runs` times
+//! frames of `shared/data` (samples a second, `--only loader`; `--only fine`: the fine step alone). Each training step is timed `--runs` times
 //! after one warm-up step and reported as medians, with its cost per sample.
 //!
 //! ```sh
-//! RAYON_NUM_THREADS=2 cargo run --release -p cfi2p-train --example bench -- [--backend flex] [--train-batches 1,8] [--fine-batch 3] [--runs 3] [--only eval|train|loader]
+//! RAYON_NUM_THREADS=2 cargo run --release -p cfi2p-train --example bench -- [--backend flex] [--train-batches 1,8] [--fine-batch 3] [--runs 3] [--only eval|train|fine|loader]
 //! ```
 //!
 //! Uses the parity fixtures (official random weights and the KITTI sample, ~100 candidates)
@@ -189,6 +189,8 @@ fn main() {
     }
     if only.is_none() || only.as_deref() == Some("train") {
         bench_train(&config, &input, &device, &train_batches, runs);
+    }
+    if only.is_none() || matches!(only.as_deref(), Some("train" | "fine")) {
         let fine_batch: usize = arg("--fine-batch").map_or(3, |b| b.parse().expect("fine batch"));
         if fine_batch > 0 {
             bench_fine_train(&config, &input, read_weights().as_ref(), &device, fine_batch, runs);
@@ -336,6 +338,16 @@ fn fine_train_breakdown(model: &FineI2P, batch: &FineInput) {
     let _ = coarse.pt_feat.clone().into_data();
     let t_coarse = t.elapsed().as_secs_f64();
     let Staged { sampling, tokens, t_feat, t_sample } = stage_tokens(model, &coarse, batch);
+    let valid = |m: &Tensor<2, Bool>| {
+        let n = m.dims().iter().product::<usize>();
+        (m.clone().int().sum().into_scalar::<i64>(), n)
+    };
+    let ((pix, pix_n), (pts, pts_n)) = (valid(&sampling.pixel_mask), valid(&sampling.pt_mask));
+    println!(
+        "fine step tokens: valid pixels {pix} of {pix_n} ({:.1} %), valid points {pts} of {pts_n} ({:.1} %)",
+        100.0 * pix as f64 / pix_n as f64,
+        100.0 * pts as f64 / pts_n as f64
+    );
     // the blocks from detached tokens, so their backward can be timed alone
     let detached = CandidateTokens {
         pix: tokens.pix.clone().detach().require_grad(),

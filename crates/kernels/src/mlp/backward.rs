@@ -16,9 +16,10 @@ use multiversion::multiversion;
 use rayon::prelude::*;
 
 use super::host::erf;
-use super::train::{CHUNK_ROWS, MlpTape, activation, gemm};
+use super::train::{CHUNK_ROWS, MlpTape, Rows, activation};
 use crate::dropout::DropMask;
 use crate::flex::{contiguous, flex_from_vec, host_f32};
+use crate::gemm::gemm;
 use crate::math::exp_non_positive;
 
 /// Work groups of the weight gradients (a fixed count: the summation order must not depend
@@ -55,14 +56,17 @@ impl Backward<Flex, 5> for MlpBackward {
     }
 }
 
-/// `dx` and `[dW1, db1, dW2, db2]` for the output's gradient `dy` (`[tokens, D]`).
+/// `dx` and `[dW1, db1, dW2, db2]` for the output's gradient `dy` (`[tokens, D]`); `dx` is 0
+/// on the rows the forward did not compute.
 pub(super) fn backward_host(tape: &MlpTape, dy: &[f32]) -> (Vec<f32>, [Vec<f32>; 4]) {
-    let [tokens, d, hidden] = tape.dims;
+    let [n, d, hidden] = tape.dims;
     let (x, w1, b1, w2) =
         (host_f32(&tape.x), host_f32(&tape.w1), host_f32(&tape.b1), host_f32(&tape.w2));
-    let chunks = tokens.div_ceil(CHUNK_ROWS);
+    let rows = &tape.rows;
+    let dy = rows.gather(dy, d);
+    let chunks = n.div_ceil(CHUNK_ROWS);
     let per_group = chunks.div_ceil(GROUPS).max(1);
-    let mut dx = vec![0f32; tokens * d];
+    let mut dx = vec![0f32; n * d];
     let groups: Vec<[Vec<f32>; 4]> = dx
         .par_chunks_mut(per_group * CHUNK_ROWS * d)
         .enumerate()
@@ -71,8 +75,7 @@ pub(super) fn backward_host(tape: &MlpTape, dy: &[f32]) -> (Vec<f32>, [Vec<f32>;
                 [vec![0f32; d * hidden], vec![0f32; hidden], vec![0f32; hidden * d], vec![0f32; d]];
             for (c, dxc) in dxg.chunks_mut(CHUNK_ROWS * d).enumerate() {
                 let row0 = (group * per_group + c) * CHUNK_ROWS;
-                let rows = dxc.len() / d;
-                let span = row0 * d..(row0 + rows) * d;
+                let span = row0 * d..row0 * d + dxc.len();
                 let chunk = Chunk { x: &x[span.clone()], dy: &dy[span], rows, row0 };
                 chunk_backward(chunk, (w1, b1, w2), [d, hidden], tape.masks, dxc, &mut acc);
             }
@@ -88,14 +91,16 @@ pub(super) fn backward_host(tape: &MlpTape, dy: &[f32]) -> (Vec<f32>, [Vec<f32>;
             }
         }
     }
-    (dx, total)
+    let [b, l, _] = tape.x_shape;
+    (rows.scatter(dx, b * l, d), total)
 }
 
-/// One chunk's rows of the input and of the output's gradient.
+/// One chunk's computed rows of the input and of the output's gradient, from computed row
+/// `row0` on.
 struct Chunk<'a> {
     x: &'a [f32],
     dy: &'a [f32],
-    rows: usize,
+    rows: &'a Rows,
     row0: usize,
 }
 
@@ -108,29 +113,30 @@ fn chunk_backward(
     dx: &mut [f32],
     [dw1, db1, dw2, db2]: &mut [Vec<f32>; 4],
 ) {
+    let n = x.len() / d;
     // dŷ = dy ⊙ M2
     let mut dyp = dy.to_vec();
     let mut keep = vec![0f32; d.max(hidden)];
     for (r, row) in dyp.chunks_exact_mut(d).enumerate() {
-        mask_y.row((row0 + r) as u64, &mut keep[..d]);
+        mask_y.row(rows.token(row0 + r), &mut keep[..d]);
         for ((v, &k), acc) in row.iter_mut().zip(&keep[..d]).zip(db2.iter_mut()) {
             *v *= k;
             *acc += *v;
         }
     }
     // z = x W1 + b1 and g = GELU(z) ⊙ M1
-    let mut z = vec![0f32; rows * hidden];
-    gemm([rows, d, hidden], x, (d, 1), w1, (hidden, 1), 0.0, &mut z);
-    let mut g = vec![0f32; rows * hidden];
-    activation(&mut z, &mut g, b1, mask_h, row0);
+    let mut z = vec![0f32; n * hidden];
+    gemm([n, d, hidden], x, (d, 1), w1, (hidden, 1), 0.0, &mut z);
+    let mut g = vec![0f32; n * hidden];
+    activation(&mut z, &mut g, b1, mask_h, rows, row0);
     // dW2 += gᵀ dŷ, then dg = dŷ W2ᵀ
-    gemm([hidden, rows, d], &g, (1, hidden), &dyp, (d, 1), 1.0, dw2);
-    gemm([rows, d, hidden], &dyp, (d, 1), w2, (1, d), 0.0, &mut g);
+    gemm([hidden, n, d], &g, (1, hidden), &dyp, (d, 1), 1.0, dw2);
+    gemm([n, d, hidden], &dyp, (d, 1), w2, (1, d), 0.0, &mut g);
     // dz = dg ⊙ M1 ⊙ GELU'(z), into g
-    gelu_backward(&z, &mut g, db1, mask_h, row0);
+    gelu_backward(&z, &mut g, db1, mask_h, rows, row0);
     // dW1 += xᵀ dz, dx = dz W1ᵀ
-    gemm([d, rows, hidden], x, (1, d), &g, (hidden, 1), 1.0, dw1);
-    gemm([rows, hidden, d], &g, (hidden, 1), w1, (1, hidden), 0.0, dx);
+    gemm([d, n, hidden], x, (1, d), &g, (hidden, 1), 1.0, dw1);
+    gemm([n, hidden, d], &g, (hidden, 1), w1, (1, hidden), 0.0, dx);
 }
 
 /// `dg ← dg ⊙ M1 ⊙ GELU'(z)` with `GELU'(z) = Φ(z) + z·φ(z)`, and `db1 += Σ_rows dg`.
@@ -139,12 +145,19 @@ fn chunk_backward(
     "x86_64+avx2+fma",
     "aarch64+neon"
 ))]
-fn gelu_backward(z: &[f32], dg: &mut [f32], db1: &mut [f32], mask: DropMask, row0: usize) {
+fn gelu_backward(
+    z: &[f32],
+    dg: &mut [f32],
+    db1: &mut [f32],
+    mask: DropMask,
+    rows: &Rows,
+    row0: usize,
+) {
     let hidden = db1.len();
     let inv_sqrt_2pi = 0.5 * std::f32::consts::FRAC_2_SQRT_PI * std::f32::consts::FRAC_1_SQRT_2;
     let mut keep = vec![0f32; hidden];
     for (r, (zr, gr)) in z.chunks_exact(hidden).zip(dg.chunks_exact_mut(hidden)).enumerate() {
-        mask.row((row0 + r) as u64, &mut keep);
+        mask.row(rows.token(row0 + r), &mut keep);
         for (((&zv, gv), &k), acc) in zr.iter().zip(gr.iter_mut()).zip(&keep).zip(db1.iter_mut()) {
             let cdf = 0.5 * (1.0 + erf(zv * std::f32::consts::FRAC_1_SQRT_2));
             let pdf = inv_sqrt_2pi * exp_non_positive(-0.5 * zv * zv);

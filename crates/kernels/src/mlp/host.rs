@@ -3,9 +3,9 @@
 use burn::nn::Linear;
 use burn::prelude::*;
 use multiversion::multiversion;
-use nalgebra::{DMatrix, DMatrixView};
 use rayon::prelude::*;
 
+use crate::gemm::gemm;
 use crate::math::exp_non_positive;
 
 /// Tokens per work item: the `[rows, hidden]` activation (512 KiB at hidden 1024) stays in
@@ -13,7 +13,7 @@ use crate::math::exp_non_positive;
 const CHUNK_ROWS: usize = 128;
 
 /// `fc2(GELU(fc1(x)))` fused on the host for inference on a CPU device: chunked over tokens,
-/// AVX-512/FMA GEMMs (`matrixmultiply` through nalgebra) and a vectorisable exact-form GELU.
+/// AVX-512/FMA GEMMs ([`crate::gemm`]) and a vectorisable exact-form GELU.
 ///
 /// Burn's GELU on flex is a scalar `erff` per element, which dominated the fine stage's
 /// masked blocks.
@@ -29,29 +29,24 @@ pub(crate) fn mlp_gelu_host(x: Tensor<3>, fc1: &Linear, fc2: &Linear) -> Tensor<
     let [d_in, hidden] = fc1.weight.dims();
     assert_eq!(d_in, d, "mlp_gelu_host: fc1 expects width {d_in}, input has {d}");
     assert_eq!(fc2.weight.dims(), [hidden, d], "mlp_gelu_host: fc2 must map {hidden} → {d}");
-    // Burn's Linear weight is [in, out] row-major = [out, in] column-major, the left factor
-    // of the column-major product out^T = W^T · x^T.
+    // Burn's Linear weight is [in, out] row-major: the right factor of x · W
     let w1 = host(fc1.weight.val());
     let w2 = host(fc2.weight.val());
     let b1 = fc1.bias.as_ref().map_or_else(|| vec![0.0; hidden], |b| host1(b.val()));
     let b2 = fc2.bias.as_ref().map_or_else(|| vec![0.0; d], |b| host1(b.val()));
     let xs = host(x.reshape([b * l, d]));
     let mut out = vec![0f32; b * l * d];
-    let w1 = DMatrixView::from_slice(&w1, hidden, d);
-    let w2 = DMatrixView::from_slice(&w2, d, hidden);
     out.par_chunks_mut(CHUNK_ROWS * d).zip(xs.par_chunks(CHUNK_ROWS * d)).for_each(|(y, x)| {
         let rows = x.len() / d;
-        let x = DMatrixView::from_slice(x, d, rows);
-        let mut h = DMatrix::<f32>::zeros(hidden, rows);
-        h.gemm(1.0, &w1, &x, 0.0);
-        for col in h.as_mut_slice().chunks_exact_mut(hidden) {
-            gelu_bias_in_place(col, &b1);
+        let mut h = vec![0f32; rows * hidden];
+        gemm([rows, d, hidden], x, (d, 1), &w1, (hidden, 1), 0.0, &mut h);
+        for row in h.chunks_exact_mut(hidden) {
+            gelu_bias_in_place(row, &b1);
         }
-        let mut yt = DMatrix::<f32>::zeros(d, rows);
-        yt.gemm(1.0, &w2, &h, 0.0);
-        for (dst, col) in y.chunks_mut(d).zip(yt.column_iter()) {
-            for ((o, v), bias) in dst.iter_mut().zip(col.iter()).zip(&b2) {
-                *o = v + bias;
+        gemm([rows, hidden, d], &h, (hidden, 1), &w2, (d, 1), 0.0, y);
+        for row in y.chunks_exact_mut(d) {
+            for (o, bias) in row.iter_mut().zip(&b2) {
+                *o += bias;
             }
         }
     });

@@ -29,9 +29,40 @@ pub fn mlp_gelu(x: Tensor<3>, fc1: &Linear, fc2: &Linear, dropout: &Dropout) -> 
         #[cfg(feature = "host")]
         Target::HostInference => host::mlp_gelu_host(x, fc1, fc2),
         #[cfg(feature = "flex")]
-        Target::FlexAutodiff => train::mlp_gelu_train(&x, fc1, fc2, dropout)
+        Target::FlexAutodiff => train::mlp_gelu_train(&x, fc1, fc2, dropout, None)
             .unwrap_or_else(|| reference::mlp_gelu(x, fc1, fc2, dropout)),
         _ => reference::mlp_gelu(x, fc1, fc2, dropout),
+    }
+}
+
+/// [`mlp_gelu`] where only the tokens with `valid` true are wanted. The flex training kernel
+/// computes those alone: the others' outputs are 0 and pass no gradient back (their upstream
+/// gradient is taken as 0). Every other target computes all tokens, so inference keeps the
+/// values the reference gives the masked ones (the parity fixtures record them).
+///
+/// For the fine stage's masked blocks, where 9 % of the pixel tokens and 71 % of the point
+/// tokens of a KITTI step are padding: no valid token reads a masked one (masked queries and
+/// keys are zeroed, masked scores filled), so skipping them changes no valid output and no
+/// parameter gradient.
+///
+/// # Shapes
+/// - `x`: `[B, L, D]`, `valid`: `[B, L]`
+/// - output: `[B, L, D]`
+pub fn mlp_gelu_valid(
+    x: Tensor<3>,
+    valid: &Tensor<2, Bool>,
+    fc1: &Linear,
+    fc2: &Linear,
+    dropout: &Dropout,
+) -> Tensor<3> {
+    match Target::of(&x.device()) {
+        #[cfg(feature = "flex")]
+        Target::FlexAutodiff => train::mlp_gelu_train(&x, fc1, fc2, dropout, Some(valid))
+            .unwrap_or_else(|| reference::mlp_gelu(x, fc1, fc2, dropout)),
+        _ => {
+            let _ = valid;
+            mlp_gelu(x, fc1, fc2, dropout)
+        }
     }
 }
 
@@ -90,7 +121,7 @@ mod tests {
         let off = DropoutConfig::new(0.0).init();
         let x =
             Tensor::<3>::random([b, l, d], Distribution::Normal(0.0, 2.0), &device).require_grad();
-        let ours = train::mlp_gelu_train(&x, &fc1, &fc2, &off).expect("flex autodiff");
+        let ours = train::mlp_gelu_train(&x, &fc1, &fc2, &off, None).expect("flex autodiff");
         let reference = reference::mlp_gelu(x.clone(), &fc1, &fc2, &off);
         assert_eq!(ours.dims(), [b, l, d]);
         assert!(rel(ours.clone(), reference.clone()) < TRAIN_TOLERANCE);
@@ -108,7 +139,7 @@ mod tests {
         let x =
             Tensor::<3>::random([b, l, d], Distribution::Normal(0.0, 2.0), &device).require_grad();
         let masks = [DropMask::new(0.3, 21), DropMask::new(0.3, 21).next()];
-        let ours = train::mlp_gelu_train_masked(&x, params(&fc1, &fc2), masks);
+        let ours = train::mlp_gelu_train_masked(&x, params(&fc1, &fc2), masks, all(b * l));
         // the composition with the same multipliers, token by token
         let keep = |mask: DropMask, width: usize| {
             let mut v = vec![0f32; b * l * width];
@@ -124,6 +155,66 @@ mod tests {
     }
 
     #[cfg(feature = "flex")]
+    fn all(tokens: usize) -> train::Rows {
+        train::Rows::All(tokens)
+    }
+
+    /// Token `i` of `[b, l]` is valid unless `i % 3 == 1` or it is in the last row's tail.
+    #[cfg(feature = "flex")]
+    fn some_valid([b, l]: [usize; 2], device: &Device) -> Tensor<2, Bool> {
+        let flags: Vec<i64> =
+            (0..b * l).map(|i| i64::from(i % 3 != 1 && i < b * l - l / 2)).collect();
+        Tensor::<2, Int>::from_data(TensorData::new(flags, [b, l]), device).equal_elem(1)
+    }
+
+    #[cfg(feature = "flex")]
+    #[test]
+    fn valid_rows_equal_the_reference_and_the_others_are_zero_without_gradient() {
+        let device = Device::flex().autodiff();
+        // 2 · 150 tokens: the 187 valid ones span two chunks
+        let [b, l, d, hidden] = [2, 150, 8, 20];
+        let (fc1, fc2) = layers(&device, [d, hidden]);
+        let off = DropoutConfig::new(0.0).init();
+        let x =
+            Tensor::<3>::random([b, l, d], Distribution::Normal(0.0, 2.0), &device).require_grad();
+        let valid = some_valid([b, l], &device);
+        let keep = valid.clone().float().unsqueeze_dim::<3>(2);
+        let ours = mlp_gelu_valid(x.clone(), &valid, &fc1, &fc2, &off);
+        let reference = reference::mlp_gelu(x.clone(), &fc1, &fc2, &off);
+        assert_eq!(ours.dims(), [b, l, d]);
+        let masked_abs = (ours.clone() * (keep.clone().neg() + 1.0)).abs().sum();
+        assert_eq!(masked_abs.into_scalar::<f32>(), 0.0, "skipped rows are 0");
+        assert!(
+            rel(ours.clone() * keep.clone(), reference.clone() * keep.clone()) < TRAIN_TOLERANCE
+        );
+        // the gradients of a loss that reads the valid rows only
+        grads_agree(ours * keep.clone(), reference * keep, &x, [&fc1, &fc2]);
+    }
+
+    #[cfg(feature = "flex")]
+    #[test]
+    fn a_token_gets_the_same_dropout_whether_or_not_others_are_skipped() {
+        use crate::dropout::DropMask;
+        let device = Device::flex().autodiff();
+        let [b, l, d, hidden] = [3, 70, 6, 11];
+        let (fc1, fc2) = layers(&device, [d, hidden]);
+        let x = Tensor::<3>::random([b, l, d], Distribution::Default, &device).require_grad();
+        let masks = [DropMask::new(0.3, 9), DropMask::new(0.3, 9).next()];
+        let valid = some_valid([b, l], &device);
+        let flags = valid.clone().int().into_data().convert::<i64>().try_to_vec::<i64>().unwrap();
+        let listed = (0..(b * l) as u32).filter(|&i| flags[i as usize] != 0).collect();
+        let some = train::mlp_gelu_train_masked(
+            &x,
+            params(&fc1, &fc2),
+            masks,
+            train::Rows::Listed(listed),
+        );
+        let every = train::mlp_gelu_train_masked(&x, params(&fc1, &fc2), masks, all(b * l));
+        let keep = valid.float().unsqueeze_dim::<3>(2);
+        assert!(rel(some * keep.clone(), every * keep) < TRAIN_TOLERANCE);
+    }
+
+    #[cfg(feature = "flex")]
     #[test]
     fn training_kernel_is_deterministic_whatever_the_scheduling() {
         use crate::dropout::DropMask;
@@ -134,7 +225,7 @@ mod tests {
         let x = Tensor::<3>::random([b, l, d], Distribution::Default, &device).require_grad();
         let masks = [DropMask::new(0.2, 5), DropMask::new(0.2, 5).next()];
         let run = || {
-            let y = train::mlp_gelu_train_masked(&x, params(&fc1, &fc2), masks);
+            let y = train::mlp_gelu_train_masked(&x, params(&fc1, &fc2), masks, all(b * l));
             let g = y.clone().sum().backward();
             (y, fc1.weight.val().grad(&g).unwrap())
         };
@@ -156,6 +247,11 @@ mod tests {
         let ours = mlp_gelu(x.clone(), &fc1, &fc2, &off);
         assert_eq!(ours.dims(), [b, l, d]);
         ours.into_data().assert_approx_eq::<f32>(&reference, Tolerance::absolute(1e-5));
+        // inference computes the masked tokens too
+        let valid = Tensor::<2, Int>::zeros([b, l], &device).equal_elem(1);
+        mlp_gelu_valid(x.clone(), &valid, &fc1, &fc2, &off)
+            .into_data()
+            .assert_approx_eq::<f32>(&reference, Tolerance::absolute(1e-5));
         #[cfg(feature = "host")]
         host::mlp_gelu_host(x, &fc1, &fc2)
             .into_data()

@@ -83,7 +83,9 @@ impl Block {
     }
 
     /// The masked block: Q ⊙ `mask_x`, K and V ⊙ `mask_y` (true = valid). Masked tokens
-    /// still get the residual and MLP updates.
+    /// still get the residual and MLP updates as in the reference, except in flex training,
+    /// where the MLP skips them ([`Mlp::forward_valid`]): the fine stage never lets a valid
+    /// token read a masked one, so no valid output and no gradient changes.
     ///
     /// # Shapes
     /// - `x`: `[B, L, D]`, `mask_x`: `[B, L]`
@@ -96,7 +98,7 @@ impl Block {
         mask_x: Tensor<2, Bool>,
         mask_y: Tensor<2, Bool>,
     ) -> Tensor<3> {
-        self.forward_inner(x, y, Some((mask_x.float(), mask_y.float()))).out
+        self.forward_inner(x, y, Some((mask_x, mask_y))).out
     }
 
     /// [`Block::forward`] returning the attention branch too.
@@ -112,13 +114,19 @@ impl Block {
         &self,
         x: Tensor<3>,
         y: Tensor<3>,
-        masks: Option<(Tensor<2>, Tensor<2>)>,
+        masks: Option<(Tensor<2, Bool>, Tensor<2, Bool>)>,
     ) -> BlockOutput {
         let xn = self.attention_norm.forward(x.clone());
         let yn = self.attention_norm.forward(y);
-        let attn_out = self.attn.forward(xn, yn, masks);
+        let valid_x = masks.as_ref().map(|(mx, _)| mx.clone());
+        let attn_out = self.attn.forward(xn, yn, masks.map(|(mx, my)| (mx.float(), my.float())));
         let x = x + attn_out.clone();
-        let out = x.clone() + self.ffn.forward(self.ffn_norm.forward(x));
+        let h = self.ffn_norm.forward(x.clone());
+        let ffn = match &valid_x {
+            Some(valid) => self.ffn.forward_valid(h, valid),
+            None => self.ffn.forward(h),
+        };
+        let out = x.clone() + ffn;
         BlockOutput { out, attn_out }
     }
 }

@@ -50,6 +50,16 @@ impl Mlp {
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         cfi2p_kernels::mlp_gelu(x, &self.fc1, &self.fc2, &self.dropout)
     }
+
+    /// [`Mlp::forward`] for the tokens where `valid` is true; the others may come out as 0
+    /// (flex training skips them, see [`cfi2p_kernels::mlp_gelu_valid`]).
+    ///
+    /// # Shapes
+    /// - `x`: `[B, L, D]`, `valid`: `[B, L]`
+    /// - output: `[B, L, D]`
+    pub fn forward_valid(&self, x: Tensor<3>, valid: &Tensor<2, Bool>) -> Tensor<3> {
+        cfi2p_kernels::mlp_gelu_valid(x, valid, &self.fc1, &self.fc2, &self.dropout)
+    }
 }
 
 #[cfg(test)]
