@@ -110,9 +110,13 @@ impl GroupPointTransformer {
         let v = pointwise_conv1d(&self.w_vs, x);
         let centers = gather_columns(node, idx.clone()); // [B, 3, N]
         let pos_enc = self.fc_delta.forward(xyz - centers); // [B, d, N]
-        let attn = self.fc_gamma.forward(q - k + pos_enc.clone()).div_scalar((d as f64).sqrt());
+        // both sums before fc_gamma, so its two [B, d, N] activations are not live beside v
+        // and pos_enc as well (the eval's memory peak is in these layers)
+        let logits_in = q - k + pos_enc.clone();
+        let values = v + pos_enc;
+        let attn = self.fc_gamma.forward(logits_in).div_scalar((d as f64).sqrt());
         // per-group, per-channel softmax and weighted sum
-        let res = group_softmax_sum(attn, v + pos_enc, idx, num_groups); // [B, d, G]
+        let res = group_softmax_sum(attn, values, idx, num_groups); // [B, d, G]
         pointwise_conv1d(&self.fc2, res) + node_features
     }
 }

@@ -204,7 +204,11 @@ impl Traced for PointEmbeddings {
             node_feat_raw.clone(),
             pt2node.clone(),
         );
-        let x_feat_mlp0 = feedback(&self.point_mlp_0, x_feat_raw.clone(), node_aa0.clone());
+        // the per-point features are kept for the trace here and otherwise dropped at their
+        // last use: held to the end, two [B, d, N] tensors (21 MB at B = 1) stayed alive
+        // through the third aggregation, the eval's memory peak
+        let kept_raw = tape.keep(|| (x_feat_raw.clone(), node_feat_raw));
+        let x_feat_mlp0 = feedback(&self.point_mlp_0, x_feat_raw, node_aa0.clone());
         let node_aa1 = self.group_transformer_1.forward(
             pc.clone(),
             x_feat_mlp0.clone(),
@@ -212,7 +216,8 @@ impl Traced for PointEmbeddings {
             node_aa0.clone(),
             pt2node.clone(),
         );
-        let pt_feat = feedback(&self.point_mlp_1, x_feat_mlp0.clone(), node_aa1.clone());
+        let kept_mlp0 = tape.keep(|| x_feat_mlp0.clone());
+        let pt_feat = feedback(&self.point_mlp_1, x_feat_mlp0, node_aa1.clone());
         let node_aa_node = self.group_transformer_node.forward(
             pc,
             pt_feat.clone(),
@@ -242,17 +247,18 @@ impl Traced for PointEmbeddings {
             proxy_feat,
             node2proxy,
         );
-        let trace = tape.keep(|| PointTrace {
-            x_feat_raw,
-            node_feat_raw,
-            node_feat_aa0: node_aa0,
-            x_feat_mlp0,
-            node_feat_aa1: node_aa1,
-            node_feat_aa_node: node_aa_node,
-            node_feat_knn: knn_states,
-            knn_idx: knn_idx.expect("traced point embeddings need at least one kNN layer"),
-            proxy_feat_aa: proxy_aa.clone(),
-        });
+        let trace =
+            kept_raw.zip(kept_mlp0).map(|((x_feat_raw, node_feat_raw), x_feat_mlp0)| PointTrace {
+                x_feat_raw,
+                node_feat_raw,
+                node_feat_aa0: node_aa0,
+                x_feat_mlp0,
+                node_feat_aa1: node_aa1,
+                node_feat_aa_node: node_aa_node,
+                node_feat_knn: knn_states,
+                knn_idx: knn_idx.expect("traced point embeddings need at least one kNN layer"),
+                proxy_feat_aa: proxy_aa.clone(),
+            });
         (PointEmbeddingsOutput { proxy_feat: proxy_aa.swap_dims(1, 2), pt_feat, node_feat }, trace)
     }
 }
