@@ -8,7 +8,9 @@
 //! | op | reference | kernels |
 //! |---|---|---|
 //! | [`attention()`] | explicit softmax · V (training), Burn's fused op (inference) | host loop (CPU inference); the same with the dropout fused in + backward (flex autodiff) |
+//! | [`attention_masked()`] | Q, K, V times their masks, then [`attention()`] | the training kernel on the valid queries and keys alone (flex autodiff) |
 //! | [`mlp_gelu()`] | Burn's linears and GELU | fused, chunked host GEMMs (CPU inference); the same with both dropouts + backward (flex autodiff) |
+//! | [`mlp_gelu_valid()`] | [`mlp_gelu()`] | the training kernel on the valid tokens alone (flex autodiff) |
 //! | [`log_optimal_transport()`] | log-domain Sinkhorn on tensors | exp-domain f64 host loop, log-domain f64 for scores beyond its range (CPU inference); the same keeping its scalings or potentials + backward (flex autodiff) |
 //! | [`batch_norm_train()`] | Burn's `batch_norm_train` | host forward + backward (flex autodiff) |
 //! | [`conv2d()`] | `Conv2d::forward` | tiled im2col × GEMM forward, input and weight gradient (flex, with and without autodiff) |
@@ -24,6 +26,8 @@
 //!
 //! The fused training kernels draw their dropout masks from a counter-based generator keyed
 //! by the row (`dropout`), seeded from the device's generator once per call.
+//!
+//! `gemm` holds the host kernels' dense products (the `gemm` crate behind one safe wrapper).
 //!
 //! [`readback`] counts the device → host reads of the model and training path (the host
 //! kernels' own reads aside), so the GPU paths' transfers per step are measured, not assumed.
@@ -56,7 +60,7 @@ pub mod target;
 #[cfg(test)]
 mod testing;
 
-pub use attention::attention;
+pub use attention::{attention, attention_masked};
 pub use batch_norm::batch_norm_train;
 pub use conv2d::conv2d;
 pub use group_softmax_sum::group_softmax_sum;

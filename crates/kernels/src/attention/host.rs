@@ -35,7 +35,8 @@ pub(crate) fn attention_host(
     let host = |t: Tensor<3>| t.into_data().convert::<f32>().try_into_vec::<f32>().expect("f32");
     let (qs, ks, vs) = (host(q), host(k), host(v));
     let dims = Dims { b, l, s, d, h: num_head };
-    let (out, _, _) = forward_host((&qs, &ks, &vs), dims, scale as f32, DropMask::new(0.0, 0));
+    let none = DropMask::new(0.0, 0);
+    let (out, _, _) = forward_host((&qs, &ks, &vs), dims, scale as f32, none, None);
     Tensor::<3>::from_data(TensorData::new(out, [b, l, d]), &device)
 }
 
@@ -55,14 +56,94 @@ impl Dims {
     }
 }
 
+/// The rows of a masked call (the fine stage's `MaskAttention` in training): the valid query
+/// rows (`[B·L]`) and each sample's valid keys, ascending. A masked key's logit is exactly 0
+/// and its value 0 (the layer zeroes K and V there), so it enters only the softmax's
+/// denominator, as `exp(0 − max)` each, and is never read; a masked query row is not
+/// computed (output 0, no gradient).
+#[derive(Debug, Clone)]
+pub(super) struct Valid {
+    pub queries: Vec<bool>,
+    pub keys: Vec<Vec<u32>>,
+}
+
+impl Valid {
+    /// From the `[B, L]` and `[B, S]` masks (true = valid), read on the host.
+    pub(super) fn of(mask_q: &Tensor<2, Bool>, mask_k: &Tensor<2, Bool>) -> Self {
+        let host = |m: &Tensor<2, Bool>| {
+            let flags = m.clone().int().into_data().convert::<i64>();
+            flags.try_into_vec::<i64>().expect("int mask").into_iter().map(|v| v != 0)
+        };
+        let [_, s] = mask_k.dims();
+        let key_flags: Vec<bool> = host(mask_k).collect();
+        let keys = key_flags
+            .chunks(s.max(1))
+            .map(|row| (0..s as u32).filter(|&j| row[j as usize]).collect())
+            .collect();
+        Valid { queries: host(mask_q).collect(), keys }
+    }
+}
+
+/// One head of one sample as the row passes see it: its valid query rows (`None`: all) and
+/// valid keys (`None`: all of the `s`), with the count of masked keys.
+#[derive(Debug, Clone, Copy)]
+pub(super) struct HeadRows<'a> {
+    pub queries: Option<&'a [bool]>,
+    pub keys: Option<&'a [u32]>,
+    pub masked_keys: usize,
+}
+
+impl<'a> HeadRows<'a> {
+    /// Sample `bi`'s rows of a call with `s` keys.
+    pub(super) fn of(valid: Option<&'a Valid>, bi: usize, l: usize, s: usize) -> Self {
+        match valid {
+            None => HeadRows { queries: None, keys: None, masked_keys: 0 },
+            Some(v) => {
+                let keys = &v.keys[bi];
+                HeadRows {
+                    queries: Some(&v.queries[bi * l..(bi + 1) * l]),
+                    keys: Some(keys),
+                    masked_keys: s - keys.len(),
+                }
+            }
+        }
+    }
+
+    /// Whether query row `i` is computed.
+    #[inline(always)]
+    pub(super) fn query(&self, i: usize) -> bool {
+        self.queries.is_none_or(|q| q[i])
+    }
+
+    /// The keys read (all `s`, or the valid ones).
+    pub(super) fn key_count(&self, s: usize) -> usize {
+        self.keys.map_or(s, <[u32]>::len)
+    }
+
+    /// Row `row`'s dropout multipliers of the keys read, drawn over all `full.len()` keys so
+    /// that a key gets the same multiplier whether or not others are masked.
+    #[inline(always)]
+    pub(super) fn keep(&self, mask: DropMask, row: u64, full: &mut [f32], keep: &mut [f32]) {
+        match self.keys {
+            None => mask.row(row, keep),
+            Some(keys) => {
+                mask.row(row, full);
+                for (k, &j) in keep.iter_mut().zip(keys) {
+                    *k = full[j as usize];
+                }
+            }
+        }
+    }
+}
+
 /// Head `h` of sample `bi`: the queries times `scale` (`[L, hd]`), the keys and the values
-/// transposed (`[hd, S]`).
+/// read (all, or `keys`) transposed (`[hd, S']`).
 pub(super) fn head_inputs(
     (q, k, v): (&[f32], &[f32], &[f32]),
     dims: Dims,
-    bi: usize,
-    h: usize,
+    (bi, h): (usize, usize),
     scale: f32,
+    keys: Option<&[u32]>,
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let Dims { l, s, d, .. } = dims;
     let hd = dims.hd();
@@ -73,25 +154,29 @@ pub(super) fn head_inputs(
             *dst = x * scale;
         }
     }
-    let (mut kt, mut vt) = (vec![0f32; hd * s], vec![0f32; hd * s]);
-    for j in 0..s {
+    let n = keys.map_or(s, <[u32]>::len);
+    let (mut kt, mut vt) = (vec![0f32; hd * n], vec![0f32; hd * n]);
+    for jj in 0..n {
+        let j = keys.map_or(jj, |keys| keys[jj] as usize);
         let row = (bi * s + j) * d + h * hd;
         for c in 0..hd {
-            kt[c * s + j] = k[row + c];
-            vt[c * s + j] = v[row + c];
+            kt[c * n + jj] = k[row + c];
+            vt[c * n + jj] = v[row + c];
         }
     }
     (qh, kt, vt)
 }
 
-/// Row `i`'s probabilities into `p` from the scaled query and the transposed keys, shifted
-/// by `max` and scaled by `inv` when given, else computing and returning them.
+/// Row `i`'s probabilities of the keys read into `p` from the scaled query and the
+/// transposed keys, shifted by `max` and scaled by `inv` when given, else computing and
+/// returning them; `masked` more keys of logit 0 count in the max and the sum.
 #[inline(always)]
 pub(super) fn probabilities(
     qi: &[f32],
     kt: &[f32],
     p: &mut [f32],
     saved: Option<(f32, f32)>,
+    masked: usize,
 ) -> (f32, f32) {
     let s = p.len();
     p.fill(0.0);
@@ -109,10 +194,13 @@ pub(super) fn probabilities(
         }
         None => {
             let max = lanes(p, p, f32::NEG_INFINITY, |m, x, _| m.max(x), f32::max);
+            let max = if masked > 0 { max.max(0.0) } else { max };
             for pj in p.iter_mut() {
                 *pj = exp_non_positive(*pj - max);
             }
-            (max, 1.0 / lanes(p, p, 0.0, |a, x, _| a + x, |a, b| a + b))
+            let sum = lanes(p, p, 0.0, |a, x, _| a + x, |a, b| a + b);
+            let sum = if masked > 0 { sum + masked as f32 * exp_non_positive(-max) } else { sum };
+            (max, 1.0 / sum)
         }
     };
     for pj in p.iter_mut() {
@@ -121,7 +209,8 @@ pub(super) fn probabilities(
     (max, inv)
 }
 
-/// One head's forward: `out` (`[L, hd]`), and each row's max and 1/Σ.
+/// One head's forward: `out` (`[L, hd]`), and each row's max and 1/Σ (0 for rows not
+/// computed).
 #[multiversion(targets(
     "x86_64+avx512f+avx512bw+avx512dq+avx512vl+avx2+fma",
     "x86_64+avx2+fma",
@@ -131,33 +220,39 @@ fn head_forward(
     (qh, kt, vt): (&[f32], &[f32], &[f32]),
     [l, s, hd]: [usize; 3],
     (mask, row0): (DropMask, u64),
+    rows: HeadRows,
     out: &mut [f32],
-    max: &mut [f32],
-    inv: &mut [f32],
+    (max, inv): (&mut [f32], &mut [f32]),
 ) {
-    let (mut p, mut keep) = (vec![0f32; s], vec![0f32; s]);
+    let n = rows.key_count(s);
+    let (mut p, mut keep, mut full) = (vec![0f32; n], vec![0f32; n], vec![0f32; s]);
     for i in 0..l {
-        (max[i], inv[i]) = probabilities(&qh[i * hd..(i + 1) * hd], kt, &mut p, None);
+        if !rows.query(i) {
+            continue;
+        }
+        let saved = probabilities(&qh[i * hd..(i + 1) * hd], kt, &mut p, None, rows.masked_keys);
+        (max[i], inv[i]) = saved;
         // inference passes a mask that keeps everything: no row of ones to draw and multiply
         if !mask.keeps_all() {
-            mask.row(row0 + i as u64, &mut keep);
+            rows.keep(mask, row0 + i as u64, &mut full, &mut keep);
             for (pj, &kj) in p.iter_mut().zip(&keep) {
                 *pj *= kj;
             }
         }
         for (c, o) in out[i * hd..(i + 1) * hd].iter_mut().enumerate() {
-            *o = lanes(&p, &vt[c * s..(c + 1) * s], 0.0, |a, x, y| a + x * y, |a, b| a + b);
+            *o = lanes(&p, &vt[c * n..(c + 1) * n], 0.0, |a, x, y| a + x * y, |a, b| a + b);
         }
     }
 }
 
 /// The forward on host slices: the output `[B, L, D]` and each row's max and 1/Σ
-/// (`[B, H, L]`).
+/// (`[B, H, L]`); with `valid`, only its rows (see [`Valid`]).
 pub(super) fn forward_host(
     (q, k, v): (&[f32], &[f32], &[f32]),
     dims: Dims,
     scale: f32,
     mask: DropMask,
+    valid: Option<&Valid>,
 ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
     let Dims { b, l, s, d, h } = dims;
     let hd = dims.hd();
@@ -165,10 +260,12 @@ pub(super) fn forward_host(
         .into_par_iter()
         .map(|bh| {
             let (bi, hi) = (bh / h, bh % h);
-            let (qh, kt, vt) = head_inputs((q, k, v), dims, bi, hi, scale);
+            let rows = HeadRows::of(valid, bi, l, s);
+            let (qh, kt, vt) = head_inputs((q, k, v), dims, (bi, hi), scale, rows.keys);
             let (mut out, mut max, mut inv) = (vec![0f32; l * hd], vec![0f32; l], vec![0f32; l]);
             let row0 = (bh * l) as u64;
-            head_forward((&qh, &kt, &vt), [l, s, hd], (mask, row0), &mut out, &mut max, &mut inv);
+            let inputs = (&qh[..], &kt[..], &vt[..]);
+            head_forward(inputs, [l, s, hd], (mask, row0), rows, &mut out, (&mut max, &mut inv));
             (out, max, inv)
         })
         .collect();

@@ -38,12 +38,49 @@ pub fn attention(
         #[cfg(feature = "host")]
         Target::HostInference => host::attention_host(q, k, v, num_head, scale),
         #[cfg(feature = "flex")]
-        Target::FlexAutodiff => train::attention_train((&q, &k, &v), num_head, scale, dropout)
-            .unwrap_or_else(|| reference::attention(q, k, v, num_head, scale, dropout)),
+        Target::FlexAutodiff => {
+            train::attention_train((&q, &k, &v), num_head, scale, dropout, None)
+                .unwrap_or_else(|| reference::attention(q, k, v, num_head, scale, dropout))
+        }
         _ if device.is_autodiff() => reference::attention(q, k, v, num_head, scale, dropout),
         // inference (dropout is the identity there)
         _ => reference::attention_fused(q, k, v, num_head, scale),
     }
+}
+
+/// The fine stage's `MaskAttention`: [`attention`] of `q ⊙ mask_q`, `k ⊙ mask_k` and
+/// `v ⊙ mask_k` (true = valid): a masked key gets logit 0 and value 0, a masked query attends
+/// uniformly.
+///
+/// The flex training kernel computes the valid query rows alone (the others come out 0 and
+/// pass no gradient back: their upstream gradient is taken as 0) and reads the valid keys
+/// alone (each masked one enters the softmax's sum as `exp(0 − max)`); in the fine stage no
+/// valid token reads a masked one, so no valid output and no parameter gradient changes.
+/// Every other target runs the composition, so inference keeps the masked rows' values (the
+/// parity fixtures record them).
+///
+/// # Shapes
+/// - `q`: `[B, L, H·hd]`, `mask_q`: `[B, L]`
+/// - `k`, `v`: `[B, S, H·hd]`, `mask_k`: `[B, S]`
+/// - output: `[B, L, H·hd]`
+pub fn attention_masked(
+    q: Tensor<3>,
+    k: Tensor<3>,
+    v: Tensor<3>,
+    (mask_q, mask_k): (&Tensor<2, Bool>, &Tensor<2, Bool>),
+    num_head: usize,
+    scale: f64,
+    dropout: &Dropout,
+) -> Tensor<3> {
+    #[cfg(feature = "flex")]
+    if matches!(Target::of(&q.device()), Target::FlexAutodiff) {
+        let masks = Some((mask_q, mask_k));
+        if let Some(out) = train::attention_train((&q, &k, &v), num_head, scale, dropout, masks) {
+            return out;
+        }
+    }
+    let (q, k, v) = reference::mask_inputs((q, k, v), mask_q, mask_k);
+    attention(q, k, v, num_head, scale, dropout)
 }
 
 #[cfg(test)]
@@ -143,7 +180,8 @@ mod tests {
         let qkv = tracked(&device);
         let [q, k, v] = qkv.clone();
         let off = DropoutConfig::new(0.0).init();
-        let ours = train::attention_train((&q, &k, &v), 2, 0.37, &off).expect("flex autodiff");
+        let ours =
+            train::attention_train((&q, &k, &v), 2, 0.37, &off, None).expect("flex autodiff");
         let reference = reference::attention(q.clone(), k.clone(), v.clone(), 2, 0.37, &off);
         assert_eq!(ours.dims(), [3, 5, 14]);
         assert!(max_abs(ours.clone(), reference.clone()) < TOLERANCE);
@@ -159,10 +197,104 @@ mod tests {
         let qkv = tracked(&device);
         let [q, k, v] = qkv.clone();
         let mask = crate::dropout::DropMask::new(0.3, 0x5EED);
-        let ours = train::attention_train_masked((&q, &k, &v), 2, 0.37, mask);
+        let ours = train::attention_train_masked((&q, &k, &v), 2, 0.37, mask, None);
         let reference = reference_with_mask(qkv.clone(), 2, 0.37, mask);
         assert!(max_abs(ours.clone(), reference.clone()) < TOLERANCE);
         grads_agree(ours, reference, &qkv);
+    }
+
+    /// `[b, n]` flags: true unless `i % 3 == 1`, and the whole of sample 1's tail from `n/2`
+    /// (a sample with a long padded end), plus sample 2 with no valid entry past 0.
+    #[cfg(feature = "flex")]
+    fn some_valid([b, n]: [usize; 2], device: &Device) -> Tensor<2, Bool> {
+        let flags: Vec<i64> = (0..b * n)
+            .map(|i| {
+                let (bi, j) = (i / n, i % n);
+                i64::from(j % 3 != 1 && !(bi == 1 && j >= n / 2) && !(bi == 2 && j > 0))
+            })
+            .collect();
+        Tensor::<2, Int>::from_data(TensorData::new(flags, [b, n]), device).equal_elem(1)
+    }
+
+    /// The masked kernel against the composition (Q, K, V multiplied by their masks) on the
+    /// valid query rows, in values and in the gradients of a loss that reads those rows, the
+    /// key and value gradients taken through the masks as the layer does.
+    #[cfg(feature = "flex")]
+    #[test]
+    fn masked_training_kernel_equals_the_composition_on_valid_rows() {
+        let device = Device::flex().autodiff();
+        let qkv = tracked(&device);
+        let [q, k, v] = qkv.clone();
+        let [b, l, _] = q.dims();
+        let s = k.dims()[1];
+        let (mask_q, mask_k) = (some_valid([b, l], &device), some_valid([b, s], &device));
+        for dropout in [0.0, 0.3] {
+            let mask = crate::dropout::DropMask::new(dropout, 0xA11);
+            let valid = Some(host::Valid::of(&mask_q, &mask_k));
+            let ours = train::attention_train_masked((&q, &k, &v), 2, 0.37, mask, valid);
+            let (qm, km, vm) =
+                reference::mask_inputs((q.clone(), k.clone(), v.clone()), &mask_q, &mask_k);
+            let reference = reference_with_mask([qm, km, vm], 2, 0.37, mask);
+            let rows = mask_q.clone().float().unsqueeze_dim::<3>(2);
+            let skipped = (ours.clone() * (rows.clone().neg() + 1.0)).abs().sum();
+            assert_eq!(skipped.into_scalar::<f32>(), 0.0, "masked query rows are 0");
+            let (ours, reference) = (ours * rows.clone(), reference * rows);
+            assert!(max_abs(ours.clone(), reference.clone()) < TOLERANCE, "dropout {dropout}");
+            // the layer multiplies K and V by the key mask before the op: their gradients
+            // count through it
+            let keys = mask_k.clone().float().unsqueeze_dim::<3>(2);
+            let w = Tensor::<3>::random(ours.dims(), Distribution::Default, &device);
+            let g_ours = (ours * w.clone()).sum().backward();
+            let g_ref = (reference * w).sum().backward();
+            for (x, name, m) in [(&q, "q", None), (&k, "k", Some(&keys)), (&v, "v", Some(&keys))] {
+                let through = |g: Tensor<3>| m.map_or(g.clone(), |m| g * m.clone());
+                let (a, r) = (through(x.grad(&g_ours).unwrap()), through(x.grad(&g_ref).unwrap()));
+                let diff = crate::testing::rel_diff(a, r);
+                assert!(diff < GRAD_TOLERANCE, "d{name}: {diff} (dropout {dropout})");
+            }
+        }
+        // the dispatcher takes it on flex autodiff, and the composition elsewhere
+        let off = DropoutConfig::new(0.0).init();
+        let masks = (&mask_q, &mask_k);
+        let dispatched = attention_masked(q.clone(), k.clone(), v.clone(), masks, 2, 0.37, &off);
+        let none = crate::dropout::DropMask::new(0.0, 0);
+        let direct = train::attention_train_masked(
+            (&q, &k, &v),
+            2,
+            0.37,
+            none,
+            Some(host::Valid::of(&mask_q, &mask_k)),
+        );
+        assert_eq!(max_abs(dispatched, direct), 0.0);
+        let plain = Device::flex();
+        let [qp, kp, vp] = [q, k, v].map(|t| t.inner().to_device(&plain));
+        let (mq, mk) = (mask_q.inner(), mask_k.inner());
+        let inference =
+            attention_masked(qp.clone(), kp.clone(), vp.clone(), (&mq, &mk), 2, 0.37, &off);
+        let (qm, km, vm) = reference::mask_inputs((qp, kp, vp), &mq, &mk);
+        let composition = reference::attention(qm, km, vm, 2, 0.37, &off);
+        assert!(max_abs(inference, composition) < TOLERANCE, "inference computes every row");
+    }
+
+    /// A masked key's content is never read: changing it moves nothing.
+    #[cfg(feature = "flex")]
+    #[test]
+    fn masked_keys_are_not_read_by_the_training_kernel() {
+        let device = Device::flex().autodiff();
+        let [q, k, v] = inputs(&device);
+        let [b, l, d] = q.dims();
+        let s = k.dims()[1];
+        let (mask_q, mask_k) = (some_valid([b, l], &device), some_valid([b, s], &device));
+        let off = DropoutConfig::new(0.0).init();
+        let noise = Tensor::<3>::random([b, s, d], Distribution::Normal(3.0, 5.0), &device);
+        let masked = mask_k.clone().bool_not().unsqueeze_dim::<3>(2).expand([b, s, d]);
+        let (k2, v2) = (
+            k.clone().mask_where(masked.clone(), noise.clone()),
+            v.clone().mask_where(masked, noise),
+        );
+        let a = attention_masked(q.clone(), k, v, (&mask_q, &mask_k), 2, 0.37, &off);
+        let c = attention_masked(q, k2, v2, (&mask_q, &mask_k), 2, 0.37, &off);
+        assert_eq!(max_abs(a, c), 0.0);
     }
 
     #[cfg(feature = "flex")]

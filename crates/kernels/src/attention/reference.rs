@@ -37,6 +37,21 @@ pub fn attention(
     merge_heads(dropout.forward(softmax(scores, 3)).matmul(v))
 }
 
+/// `(q ⊙ mask_q, k ⊙ mask_k, v ⊙ mask_k)`: the inputs of the fine stage's `MaskAttention`
+/// (true = valid).
+///
+/// # Shapes
+/// - `q`: `[B, L, D]`, `mask_q`: `[B, L]`; `k`, `v`: `[B, S, D]`, `mask_k`: `[B, S]`
+pub fn mask_inputs(
+    (q, k, v): (Tensor<3>, Tensor<3>, Tensor<3>),
+    mask_q: &Tensor<2, Bool>,
+    mask_k: &Tensor<2, Bool>,
+) -> (Tensor<3>, Tensor<3>, Tensor<3>) {
+    let mq = mask_q.clone().float().unsqueeze_dim::<3>(2); // [B, L, 1]
+    let mk = mask_k.clone().float().unsqueeze_dim::<3>(2); // [B, S, 1]
+    (q * mq, k * mk.clone(), v * mk)
+}
+
 /// The same through Burn's fused attention op (no probabilities materialised, no dropout):
 /// for inference on devices without a host kernel.
 ///

@@ -17,7 +17,7 @@ use burn_dispatch::backends::autodiff::checkpoint::strategy::NoCheckpointing;
 use burn_dispatch::backends::autodiff::ops::{Backward, OpsKind};
 use burn_dispatch::backends::flex::FlexTensor;
 
-use super::host::{Dims, forward_host};
+use super::host::{Dims, Valid, forward_host};
 use crate::dropout::DropMask;
 use crate::flex::{contiguous, flex_from_vec, from_ad, host_f32, into_ad, is_flex_autodiff};
 
@@ -32,6 +32,8 @@ pub(super) struct AttentionTape {
     pub(super) mask: DropMask,
     pub(super) dims: Dims,
     pub(super) scale: f32,
+    /// The rows of a masked call.
+    pub(super) valid: Option<Valid>,
 }
 
 /// [`super::attention`] on flex autodiff with the dropout of `dropout` (when it is in
@@ -47,6 +49,7 @@ pub(super) fn attention_train(
     num_head: usize,
     scale: f64,
     dropout: &Dropout,
+    masks: Option<(&Tensor<2, Bool>, &Tensor<2, Bool>)>,
 ) -> Option<Tensor<3>> {
     let device = q.device();
     let [b, l, d] = q.dims();
@@ -57,16 +60,23 @@ pub(super) fn attention_train(
     assert_eq!(k.dims(), [b, s, d], "attention: key shape {:?}", k.dims());
     assert_eq!(v.dims(), [b, s, d], "attention: value shape {:?}", v.dims());
     assert!(num_head > 0 && d % num_head == 0, "attention: width {d} over {num_head} heads");
+    let valid = masks.map(|(mask_q, mask_k)| {
+        assert_eq!(mask_q.dims(), [b, l], "attention: a [{b}, {l}] query mask");
+        assert_eq!(mask_k.dims(), [b, s], "attention: a [{b}, {s}] key mask");
+        Valid::of(mask_q, mask_k)
+    });
     let mask = DropMask::of(dropout, &device);
-    Some(attention_train_masked((q, k, v), num_head, scale, mask))
+    Some(attention_train_masked((q, k, v), num_head, scale, mask, valid))
 }
 
-/// [`attention_train`] with a given mask (flex autodiff tensors, non-empty).
+/// [`attention_train`] with a given dropout mask and the rows of a masked call (flex
+/// autodiff tensors, non-empty).
 pub(super) fn attention_train_masked(
     (q, k, v): (&Tensor<3>, &Tensor<3>, &Tensor<3>),
     num_head: usize,
     scale: f64,
     mask: DropMask,
+    valid: Option<Valid>,
 ) -> Tensor<3> {
     let [b, l, d] = q.dims();
     let [_, s, _] = k.dims();
@@ -75,8 +85,13 @@ pub(super) fn attention_train_masked(
     let (qc, kc, vc) =
         (contiguous(q_ad.primitive()), contiguous(k_ad.primitive()), contiguous(v_ad.primitive()));
     let scale = scale as f32;
-    let (out, max, inv) =
-        forward_host((host_f32(&qc), host_f32(&kc), host_f32(&vc)), dims, scale, mask);
+    let (out, max, inv) = forward_host(
+        (host_f32(&qc), host_f32(&kc), host_f32(&vc)),
+        dims,
+        scale,
+        mask,
+        valid.as_ref(),
+    );
     let out = flex_from_vec(out, vec![b, l, d]);
     let tracked = match super::backward::AttentionBackward
         .prepare::<NoCheckpointing>([q_ad.node(), k_ad.node(), v_ad.node()])
@@ -84,7 +99,7 @@ pub(super) fn attention_train_masked(
         .stateful()
     {
         OpsKind::Tracked(prep) => {
-            let tape = AttentionTape { q: qc, k: kc, v: vc, max, inv, mask, dims, scale };
+            let tape = AttentionTape { q: qc, k: kc, v: vc, max, inv, mask, dims, scale, valid };
             prep.finish(Arc::new(tape), out)
         }
         OpsKind::UnTracked(prep) => prep.finish(out),

@@ -60,32 +60,32 @@ impl AttentionConfig {
 impl Attention {
     /// `x` attends to `y`. With masks, Q is multiplied by `mask_x` and K, V by `mask_y`
     /// (the fine stage's `MaskAttention`): a masked key gets logit 0 and value 0, a masked query
-    /// attends uniformly; no logit is set to −∞.
+    /// attends uniformly; no logit is set to −∞. (Flex training skips the masked queries and
+    /// keys: [`cfi2p_kernels::attention_masked`].)
     ///
     /// # Shapes
     /// - `x`: `[B, L, D]` (already normalised)
     /// - `y`: `[B, S, D]` (already normalised)
-    /// - `masks`: `([B, L], [B, S])` as 1.0 (valid) / 0.0 floats
+    /// - `masks`: `([B, L], [B, S])`, true = valid
     /// - output: `[B, L, D]`
     pub fn forward(
         &self,
         x: Tensor<3>,
         y: Tensor<3>,
-        masks: Option<(Tensor<2>, Tensor<2>)>,
+        masks: Option<(Tensor<2, Bool>, Tensor<2, Bool>)>,
     ) -> Tensor<3> {
         let d = x.dims()[2];
-        let mut q = self.query.forward(x);
-        let mut k = self.key.forward(y.clone());
-        let mut v = self.value.forward(y);
-        if let Some((mx, my)) = masks {
-            let mx = mx.unsqueeze_dim::<3>(2); // [B, L, 1]
-            let my = my.unsqueeze_dim::<3>(2); // [B, S, 1]
-            q = q * mx;
-            k = k * my.clone();
-            v = v * my;
-        }
+        let q = self.query.forward(x);
+        let k = self.key.forward(y.clone());
+        let v = self.value.forward(y);
         let scale = 1.0 / ((d / self.num_head) as f64).sqrt();
-        let context = cfi2p_kernels::attention(q, k, v, self.num_head, scale, &self.attn_dropout);
+        let (heads, dropout) = (self.num_head, &self.attn_dropout);
+        let context = match &masks {
+            Some((mx, my)) => {
+                cfi2p_kernels::attention_masked(q, k, v, (mx, my), heads, scale, dropout)
+            }
+            None => cfi2p_kernels::attention(q, k, v, heads, scale, dropout),
+        };
         self.proj_dropout.forward(self.out.forward(context))
     }
 }

@@ -119,7 +119,7 @@ impl Block {
         let xn = self.attention_norm.forward(x.clone());
         let yn = self.attention_norm.forward(y);
         let valid_x = masks.as_ref().map(|(mx, _)| mx.clone());
-        let attn_out = self.attn.forward(xn, yn, masks.map(|(mx, my)| (mx.float(), my.float())));
+        let attn_out = self.attn.forward(xn, yn, masks);
         let x = x + attn_out.clone();
         let h = self.ffn_norm.forward(x.clone());
         let ffn = match &valid_x {
