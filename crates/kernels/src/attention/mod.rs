@@ -203,14 +203,16 @@ mod tests {
         grads_agree(ours, reference, &qkv);
     }
 
-    /// `[b, n]` flags: true unless `i % 3 == 1`, and the whole of sample 1's tail from `n/2`
-    /// (a sample with a long padded end), plus sample 2 with no valid entry past 0.
+    /// `[b, n]` flags: true unless `i % 3 == 1`, and false over sample 1's tail from `n/2` (a
+    /// sample with a long padded end) and over sample 2 past entry 0, or all of sample 2 when
+    /// `empty_last` (the keys of a query that can read none).
     #[cfg(feature = "flex")]
-    fn some_valid([b, n]: [usize; 2], device: &Device) -> Tensor<2, Bool> {
+    fn some_valid([b, n]: [usize; 2], empty_last: bool, device: &Device) -> Tensor<2, Bool> {
         let flags: Vec<i64> = (0..b * n)
             .map(|i| {
                 let (bi, j) = (i / n, i % n);
-                i64::from(j % 3 != 1 && !(bi == 1 && j >= n / 2) && !(bi == 2 && j > 0))
+                let last = bi == 2 && (j > 0 || empty_last);
+                i64::from(j % 3 != 1 && !(bi == 1 && j >= n / 2) && !last)
             })
             .collect();
         Tensor::<2, Int>::from_data(TensorData::new(flags, [b, n]), device).equal_elem(1)
@@ -227,7 +229,8 @@ mod tests {
         let [q, k, v] = qkv.clone();
         let [b, l, _] = q.dims();
         let s = k.dims()[1];
-        let (mask_q, mask_k) = (some_valid([b, l], &device), some_valid([b, s], &device));
+        let (mask_q, mask_k) =
+            (some_valid([b, l], false, &device), some_valid([b, s], true, &device));
         for dropout in [0.0, 0.3] {
             let mask = crate::dropout::DropMask::new(dropout, 0xA11);
             let valid = Some(host::Valid::of(&mask_q, &mask_k));
@@ -284,7 +287,8 @@ mod tests {
         let [q, k, v] = inputs(&device);
         let [b, l, d] = q.dims();
         let s = k.dims()[1];
-        let (mask_q, mask_k) = (some_valid([b, l], &device), some_valid([b, s], &device));
+        let (mask_q, mask_k) =
+            (some_valid([b, l], false, &device), some_valid([b, s], false, &device));
         let off = DropoutConfig::new(0.0).init();
         let noise = Tensor::<3>::random([b, s, d], Distribution::Normal(3.0, 5.0), &device);
         let masked = mask_k.clone().bool_not().unsqueeze_dim::<3>(2).expand([b, s, d]);

@@ -191,4 +191,41 @@ mod tests {
         let c = block.forward_masked(x, changed, mx, my);
         a.into_data().assert_approx_eq::<f32>(&c.into_data(), Tolerance::absolute(1e-6));
     }
+
+    /// Training (flex autodiff, where the kernels skip masked tokens): changing the padded
+    /// queries and keys moves no valid output row and no parameter gradient of a loss on them.
+    #[test]
+    fn training_valid_rows_do_not_depend_on_padded_tokens() {
+        let device = Device::flex().autodiff();
+        let [b, l, s, d] = [2, 5, 7, 16];
+        let block = small(&device);
+        let x = Tensor::<3>::random([b, l, d], Distribution::Default, &device);
+        let y = Tensor::<3>::random([b, s, d], Distribution::Default, &device);
+        let mx = Tensor::<2, Int>::from_ints([[1, 0, 1, 1, 0], [1, 1, 0, 0, 0]], &device);
+        let my =
+            Tensor::<2, Int>::from_ints([[1, 1, 0, 1, 1, 0, 0], [0, 1, 1, 1, 1, 1, 1]], &device);
+        let (mx, my) = (mx.equal_elem(1), my.equal_elem(1));
+        let noise =
+            |dims: [usize; 3]| Tensor::<3>::random(dims, Distribution::Normal(4.0, 3.0), &device);
+        let pad = |m: &Tensor<2, Bool>, n: usize| {
+            m.clone().bool_not().unsqueeze_dim::<3>(2).expand([b, n, d])
+        };
+        let x2 = x.clone().mask_where(pad(&mx, l), noise([b, l, d]));
+        let y2 = y.clone().mask_where(pad(&my, s), noise([b, s, d]));
+        let keep = mx.clone().float().unsqueeze_dim::<3>(2);
+        let w = Tensor::<3>::random([b, l, d], Distribution::Default, &device);
+        let run = |x: Tensor<3>, y: Tensor<3>| {
+            let out = block.forward_masked(x, y, mx.clone(), my.clone()) * keep.clone();
+            let grads = (out.clone() * w.clone()).sum().backward();
+            let dw = block.ffn.fc1.weight.val().grad(&grads).unwrap();
+            let dq = block.attn.query.weight.val().grad(&grads).unwrap();
+            (out.inner(), dw, dq)
+        };
+        let (a, a_fc1, a_q) = run(x, y);
+        let (c, c_fc1, c_q) = run(x2, y2);
+        let tol = Tolerance::absolute(1e-5);
+        a.into_data().assert_approx_eq::<f32>(&c.into_data(), tol);
+        a_fc1.into_data().assert_approx_eq::<f32>(&c_fc1.into_data(), tol);
+        a_q.into_data().assert_approx_eq::<f32>(&c_q.into_data(), tol);
+    }
 }
