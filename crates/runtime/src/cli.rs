@@ -17,6 +17,15 @@ pub fn main(body: impl FnOnce() -> anyhow::Result<()>) -> ExitCode {
     })
 }
 
+/// [`main`] with [`crate::start_inference`]: the evaluation and registration binaries.
+pub fn main_inference(body: impl FnOnce() -> anyhow::Result<()>) -> ExitCode {
+    run(|| {
+        crate::start_inference()
+            .map_err(|e| anyhow::anyhow!("building the CPU thread pool: {e}"))?;
+        body()
+    })
+}
+
 /// [`main`] without [`crate::start`] (for a tool that keeps the default allocator settings
 /// and thread pool).
 pub fn run(body: impl FnOnce() -> anyhow::Result<()>) -> ExitCode {

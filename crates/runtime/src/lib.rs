@@ -10,7 +10,7 @@ pub mod alloc;
 pub mod cli;
 pub mod threads;
 
-pub use cli::{main, run};
+pub use cli::{main, main_inference, run};
 
 /// The one start-up call of every binary: [`alloc::keep_freed_pages`], then
 /// [`threads::main_thread_joins_pool`].
@@ -20,4 +20,15 @@ pub use cli::{main, run};
 pub fn start() -> Result<(), rayon::ThreadPoolBuildError> {
     alloc::keep_freed_pages();
     threads::main_thread_joins_pool()
+}
+
+/// [`start`] for the inference binaries (evaluation, registration, export): freed pages go
+/// back to the OS after [`alloc::INFERENCE_PURGE_DELAY_MS`] instead of staying mapped.
+///
+/// # Errors
+/// As [`start`].
+pub fn start_inference() -> Result<(), rayon::ThreadPoolBuildError> {
+    start()?;
+    alloc::return_freed_pages();
+    Ok(())
 }

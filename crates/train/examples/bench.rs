@@ -185,7 +185,10 @@ fn main() {
 
     let only = arg("--only");
     if only.is_none() || only.as_deref() == Some("eval") {
+        // as cfi2p-eval and cfi2p-register run: freed pages returned after a short delay
+        cfi2p_runtime::alloc::return_freed_pages();
         bench_eval(&model, &config, &input, runs);
+        cfi2p_runtime::alloc::keep_freed_pages();
     }
     if only.is_none() || only.as_deref() == Some("train") {
         bench_train(&config, &input, &device, &train_batches, runs);

@@ -51,7 +51,7 @@ struct Args {
 }
 
 fn main() -> ExitCode {
-    cfi2p_runtime::main(run)
+    cfi2p_runtime::main_inference(run)
 }
 
 fn run() -> anyhow::Result<()> {
