@@ -48,6 +48,14 @@ pub(crate) fn host_f32(t: &FlexTensor) -> &[f32] {
     t.as_slice::<f32>().expect("contiguous f32 flex tensor")
 }
 
+/// The indices (row-major) where a mask is true: a kernel's own read of its input, not a
+/// counted model readback (`crate::readback`).
+pub(crate) fn true_indices<const D: usize>(mask: &Tensor<D, Bool>) -> Vec<u32> {
+    let flags = mask.clone().int().into_data().convert::<i64>();
+    let flags = flags.try_into_vec::<i64>().expect("int mask");
+    flags.iter().enumerate().filter(|(_, v)| **v != 0).map(|(i, _)| i as u32).collect()
+}
+
 pub(crate) fn flex_from_vec(values: Vec<f32>, shape: Vec<usize>) -> FlexTensor {
     FlexTensor::from_data(TensorData::new(values, shape))
 }

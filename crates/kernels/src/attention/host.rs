@@ -67,23 +67,6 @@ pub(super) struct Valid {
     pub keys: Vec<Vec<u32>>,
 }
 
-impl Valid {
-    /// From the `[B, L]` and `[B, S]` masks (true = valid), read on the host.
-    pub(super) fn of(mask_q: &Tensor<2, Bool>, mask_k: &Tensor<2, Bool>) -> Self {
-        let host = |m: &Tensor<2, Bool>| {
-            let flags = m.clone().int().into_data().convert::<i64>();
-            flags.try_into_vec::<i64>().expect("int mask").into_iter().map(|v| v != 0)
-        };
-        let [_, s] = mask_k.dims();
-        let key_flags: Vec<bool> = host(mask_k).collect();
-        let keys = key_flags
-            .chunks(s.max(1))
-            .map(|row| (0..s as u32).filter(|&j| row[j as usize]).collect())
-            .collect();
-        Valid { queries: host(mask_q).collect(), keys }
-    }
-}
-
 /// One head of one sample as the row passes see it: its valid query rows (`None`: all) and
 /// valid keys (`None`: all of the `s`), with the count of masked keys.
 #[derive(Debug, Clone, Copy)]

@@ -233,7 +233,7 @@ mod tests {
             (some_valid([b, l], false, &device), some_valid([b, s], true, &device));
         for dropout in [0.0, 0.3] {
             let mask = crate::dropout::DropMask::new(dropout, 0xA11);
-            let valid = Some(host::Valid::of(&mask_q, &mask_k));
+            let valid = Some(train::valid_rows(&mask_q, &mask_k));
             let ours = train::attention_train_masked((&q, &k, &v), 2, 0.37, mask, valid);
             let (qm, km, vm) =
                 reference::mask_inputs((q.clone(), k.clone(), v.clone()), &mask_q, &mask_k);
@@ -266,7 +266,7 @@ mod tests {
             2,
             0.37,
             none,
-            Some(host::Valid::of(&mask_q, &mask_k)),
+            Some(train::valid_rows(&mask_q, &mask_k)),
         );
         assert_eq!(max_abs(dispatched, direct), 0.0);
         let plain = Device::flex();

@@ -19,7 +19,9 @@ use burn_dispatch::backends::flex::FlexTensor;
 
 use super::host::{Dims, Valid, forward_host};
 use crate::dropout::DropMask;
-use crate::flex::{contiguous, flex_from_vec, from_ad, host_f32, into_ad, is_flex_autodiff};
+use crate::flex::{
+    contiguous, flex_from_vec, from_ad, host_f32, into_ad, is_flex_autodiff, true_indices,
+};
 
 /// What the backward pass needs: the inputs, each row's max and 1/Σ (`[B, H, L]`), the mask.
 #[derive(Debug)]
@@ -63,10 +65,25 @@ pub(super) fn attention_train(
     let valid = masks.map(|(mask_q, mask_k)| {
         assert_eq!(mask_q.dims(), [b, l], "attention: a [{b}, {l}] query mask");
         assert_eq!(mask_k.dims(), [b, s], "attention: a [{b}, {s}] key mask");
-        Valid::of(mask_q, mask_k)
+        valid_rows(mask_q, mask_k)
     });
     let mask = DropMask::of(dropout, &device);
     Some(attention_train_masked((q, k, v), num_head, scale, mask, valid))
+}
+
+/// The rows of a masked call from its `[B, L]` query and `[B, S]` key masks (true = valid).
+pub(super) fn valid_rows(mask_q: &Tensor<2, Bool>, mask_k: &Tensor<2, Bool>) -> Valid {
+    let [b, l] = mask_q.dims();
+    let [_, s] = mask_k.dims();
+    let mut queries = vec![false; b * l];
+    for i in true_indices(mask_q) {
+        queries[i as usize] = true;
+    }
+    let mut keys = vec![Vec::new(); b];
+    for j in true_indices(mask_k) {
+        keys[j as usize / s].push(j % s as u32);
+    }
+    Valid { queries, keys }
 }
 
 /// [`attention_train`] with a given dropout mask and the rows of a masked call (flex

@@ -55,15 +55,15 @@ pub fn mlp_gelu_valid(
     fc2: &Linear,
     dropout: &Dropout,
 ) -> Tensor<3> {
-    match Target::of(&x.device()) {
-        #[cfg(feature = "flex")]
-        Target::FlexAutodiff => train::mlp_gelu_train(&x, fc1, fc2, dropout, Some(valid))
-            .unwrap_or_else(|| reference::mlp_gelu(x, fc1, fc2, dropout)),
-        _ => {
-            let _ = valid;
-            mlp_gelu(x, fc1, fc2, dropout)
-        }
+    #[cfg(feature = "flex")]
+    if matches!(Target::of(&x.device()), Target::FlexAutodiff)
+        && let Some(out) = train::mlp_gelu_train(&x, fc1, fc2, dropout, Some(valid))
+    {
+        return out;
     }
+    #[cfg(not(feature = "flex"))]
+    let _ = valid; // every row is computed without the training kernel
+    mlp_gelu(x, fc1, fc2, dropout)
 }
 
 #[cfg(test)]

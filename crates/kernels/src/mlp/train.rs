@@ -18,7 +18,9 @@ use rayon::prelude::*;
 
 use super::host::gelu;
 use crate::dropout::DropMask;
-use crate::flex::{contiguous, flex_from_vec, from_ad, host_f32, into_ad, is_flex_autodiff};
+use crate::flex::{
+    contiguous, flex_from_vec, from_ad, host_f32, into_ad, is_flex_autodiff, true_indices,
+};
 use crate::gemm::gemm;
 
 /// Tokens per work item, as in the inference kernel: the `[rows, hidden]` activation stays
@@ -185,12 +187,7 @@ pub(super) fn mlp_gelu_train(
         None => Rows::All(b * l),
         Some(valid) => {
             assert_eq!(valid.dims(), [b, l], "mlp_gelu: a [{b}, {l}] token mask");
-            // the host kernel's own read of its input (not a counted model readback)
-            let flags = valid.clone().int().into_data().convert::<i64>();
-            let flags = flags.try_into_vec::<i64>().expect("int mask");
-            Rows::Listed(
-                flags.iter().enumerate().filter(|(_, v)| **v != 0).map(|(i, _)| i as u32).collect(),
-            )
+            Rows::Listed(true_indices(valid))
         }
     };
     let mask = DropMask::of(dropout, &device);
