@@ -40,6 +40,12 @@ pub fn return_freed_pages() {
     set_purge_delay(INFERENCE_PURGE_DELAY_MS);
 }
 
+/// Return freed pages to the OS as soon as they are freed: slow (every large block faults in
+/// again), for measuring what is live from the resident size (the bench's memory breakdown).
+pub fn return_freed_pages_at_once() {
+    set_purge_delay(0);
+}
+
 /// mimalloc's `purge_delay` in milliseconds (-1: never).
 #[allow(unsafe_code)]
 fn set_purge_delay(ms: std::ffi::c_long) {

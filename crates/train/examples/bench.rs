@@ -33,11 +33,25 @@ use cfi2p_model::{Backend, StateDict, Tape};
 use cfi2p_testkit::model::node2proxy;
 
 fn peak_rss_mib() -> f64 {
+    status_mib("VmHWM:")
+}
+
+fn status_mib(key: &str) -> f64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).map(|l| l.to_string()))
+        .and_then(|s| s.lines().find(|l| l.starts_with(key)).map(|l| l.to_string()))
         .and_then(|l| l.split_whitespace().nth(1).and_then(|v| v.parse::<f64>().ok()))
         .map_or(f64::NAN, |kb| kb / 1024.0)
+}
+
+fn rss_mib() -> f64 {
+    status_mib("VmRSS:")
+}
+
+/// Starts a new peak (`VmHWM`) at the current resident size.
+fn reset_peak_rss() {
+    // 5: reset the peak resident set size (proc(5), /proc/pid/clear_refs)
+    let _ = std::fs::write("/proc/self/clear_refs", "5");
 }
 
 fn median(mut v: Vec<f64>) -> f64 {
@@ -501,17 +515,31 @@ fn train_breakdown(config: &FineI2PConfig, input: &FineInput, device: &Device, b
     let x = &input.coarse;
     let img = Tensor::cat(vec![x.img.clone(); b], 0).autodiff();
     let rep = |t: Tensor<3>| Tensor::cat(vec![t; b], 0).autodiff();
+    // memory: freed pages returned at once, so the resident size is what is live: the
+    // forward's output and what autodiff keeps for the backward, then the backward's peak
+    let memory = std::env::args().any(|a| a == "--memory");
+    if memory {
+        cfi2p_runtime::alloc::return_freed_pages_at_once();
+    }
     let time = |name: &str, f: &dyn Fn() -> Tensor<3>| {
         let _ = f().sum().backward(); // warm-up: first-touch page faults are not the op's cost
+        let rss = rss_mib();
+        reset_peak_rss();
         let t = Instant::now();
         let y = f();
         let _ = y.clone().into_data();
         let t_fwd = t.elapsed().as_secs_f64();
+        let held = rss_mib() - rss;
         let _ = y.sum().backward();
-        println!(
-            "{name}: forward {t_fwd:.3} s, backward {:.3} s",
-            t.elapsed().as_secs_f64() - t_fwd
-        );
+        let t_bwd = t.elapsed().as_secs_f64() - t_fwd;
+        if memory {
+            let peak = peak_rss_mib() - rss;
+            println!(
+                "{name}: forward {t_fwd:.3} s, backward {t_bwd:.3} s; held after the forward {held:.0} MiB, peak {peak:.0} MiB"
+            );
+        } else {
+            println!("{name}: forward {t_fwd:.3} s, backward {t_bwd:.3} s");
+        }
     };
     let emb = &coarse.img_transformer.embeddings;
     time("image CNN", &|| emb.mini_resnet.forward(img.clone()).flatten(2, 3));
@@ -525,6 +553,28 @@ fn train_breakdown(config: &FineI2PConfig, input: &FineInput, device: &Device, b
         }
         t
     });
+    if memory {
+        let e = &coarse.pt_transformer.embeddings;
+        let pc = rep(x.pc.clone());
+        let node = rep(x.node.clone());
+        let pt2node = Tensor::cat(vec![x.pt2node.clone(); b], 0).autodiff();
+        let raw = e.raw_point_mlp.forward(pc.clone()).detach().require_grad();
+        let node_raw = e.raw_point_mlp.forward(node.clone()).detach().require_grad();
+        time("  raw MiniPointNet on the points", &|| e.raw_point_mlp.forward(pc.clone()));
+        time("  AA 0", &|| {
+            e.group_transformer_0.forward(
+                pc.clone(),
+                raw.clone(),
+                node.clone(),
+                node_raw.clone(),
+                pt2node.clone(),
+            )
+        });
+        time("  feedback MiniPointNet", &|| {
+            let back = cfi2p_kernels::index::gather_columns(node_raw.clone(), pt2node.clone());
+            e.point_mlp_0.forward(Tensor::cat(vec![raw.clone(), back], 1))
+        });
+    }
     time("point side", &|| {
         coarse
             .pt_transformer
@@ -536,15 +586,17 @@ fn train_breakdown(config: &FineI2PConfig, input: &FineInput, device: &Device, b
             })
             .proxy
     });
-    let full = coarse.forward(CoarseInput {
-        img: img.clone(),
-        pc: rep(x.pc.clone()),
-        node: rep(x.node.clone()),
-        pt2node: Tensor::cat(vec![x.pt2node.clone(); b], 0).autodiff(),
-        node2proxy: Tensor::cat(vec![x.node2proxy.clone(); b], 0).autodiff(),
-    });
-    let img_proxy = full.img_proxy.detach().require_grad();
-    let pt_proxy = full.pt_proxy.detach().require_grad();
+    // the full forward's graph goes at the end of the block: only the detached proxies stay
+    let (img_proxy, pt_proxy) = {
+        let full = coarse.forward(CoarseInput {
+            img: img.clone(),
+            pc: rep(x.pc.clone()),
+            node: rep(x.node.clone()),
+            pt2node: Tensor::cat(vec![x.pt2node.clone(); b], 0).autodiff(),
+            node2proxy: Tensor::cat(vec![x.node2proxy.clone(); b], 0).autodiff(),
+        });
+        (full.img_proxy.detach().require_grad(), full.pt_proxy.detach().require_grad())
+    };
     time("6 rounds + OT (from the proxies of a full forward)", &|| {
         let (mut ip, mut pp) = (img_proxy.clone(), pt_proxy.clone());
         for r in 0..coarse.p2i_ca_layers.len() {
@@ -555,6 +607,17 @@ fn train_breakdown(config: &FineI2PConfig, input: &FineInput, device: &Device, b
         }
         let s = ip.matmul(pp.swap_dims(1, 2));
         cfi2p_kernels::log_optimal_transport(s, coarse.bin_score.val(), coarse.sinkhorn_iters)
+    });
+    time("whole coarse forward", &|| {
+        coarse
+            .forward(CoarseInput {
+                img: img.clone(),
+                pc: rep(x.pc.clone()),
+                node: rep(x.node.clone()),
+                pt2node: Tensor::cat(vec![x.pt2node.clone(); b], 0).autodiff(),
+                node2proxy: Tensor::cat(vec![x.node2proxy.clone(); b], 0).autodiff(),
+            })
+            .log_assign
     });
 }
 
