@@ -10,7 +10,7 @@ use rayon::prelude::*;
 use crate::flex::{contiguous, flex_from_vec, from_ad, host_f32, into_ad};
 
 /// Per-channel `(Σ a·b, Σ a)` style reductions over `[B, C, S]` data, channel-parallel.
-pub(super) fn per_channel<F>(dims: [usize; 3], f: F) -> Vec<(f64, f64)>
+pub(crate) fn per_channel<F>(dims: [usize; 3], f: F) -> Vec<(f64, f64)>
 where
     F: Fn(usize, usize) -> (f64, f64) + Sync,
 {
@@ -29,7 +29,7 @@ where
 /// `Σ_i f(a_i, b_i)` with the terms in f32 and 8 independent f64 accumulators (so it
 /// vectorises; f64 because BN's sums over ~10⁵ terms per channel nearly cancel).
 #[inline(always)]
-pub(super) fn lane_sum(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32) -> f64 {
+pub(crate) fn lane_sum(a: &[f32], b: &[f32], f: impl Fn(f32, f32) -> f32) -> f64 {
     const LANES: usize = 8;
     let mut acc = [0f64; LANES];
     let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));

@@ -8,7 +8,7 @@
 #[cfg(feature = "flex")]
 mod backward;
 #[cfg(feature = "flex")]
-mod host;
+pub(crate) mod host;
 pub mod reference;
 
 use burn::prelude::*;

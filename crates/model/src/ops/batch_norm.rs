@@ -1,5 +1,6 @@
 use burn::nn::BatchNorm;
 use burn::prelude::*;
+use burn::tensor::module::BatchNormTrainOutput;
 
 /// Batch normalisation with PyTorch's running-statistics rule.
 ///
@@ -14,24 +15,40 @@ use burn::prelude::*;
 /// - `x`: `[B, C, ...]`
 /// - output: `[B, C, ...]`
 pub fn batch_norm<const D: usize>(bn: &BatchNorm, x: Tensor<D>) -> Tensor<D> {
-    if !(x.device().is_autodiff() && bn.training.is_enabled()) {
+    if !is_training(bn, &x) {
         return bn.forward(x);
     }
     let dims = x.dims();
+    let out = cfi2p_kernels::batch_norm_train(x, bn.gamma.val(), bn.beta.val(), bn.epsilon);
+    update_running_statistics(bn, &out, &dims);
+    out.output
+}
+
+/// Whether `bn` normalises `x` with the batch's statistics (an autodiff device and the module
+/// in training), where [`update_running_statistics`] must follow.
+pub(crate) fn is_training<const D: usize>(bn: &BatchNorm, x: &Tensor<D>) -> bool {
+    x.device().is_autodiff() && bn.training.is_enabled()
+}
+
+/// PyTorch's running-statistics rule after a training-mode normalisation of an input of
+/// shape `dims`: momentum towards the batch mean and the *unbiased* batch variance.
+pub(crate) fn update_running_statistics<const D: usize>(
+    bn: &BatchNorm,
+    out: &BatchNormTrainOutput<D>,
+    dims: &[usize; D],
+) {
     let channels = dims[1];
     let n = (dims.iter().product::<usize>() / channels.max(1)) as f64;
-    let out = cfi2p_kernels::batch_norm_train(x, bn.gamma.val(), bn.beta.val(), bn.epsilon);
     let device = out.output.device();
     let unbiased = if n > 1.0 { n / (n - 1.0) } else { 1.0 };
     let momentum = bn.momentum;
     let mean = bn.running_mean.value_sync().to_device(&device);
     let var = bn.running_var.value_sync().to_device(&device);
-    let mean = mean.mul_scalar(1.0 - momentum) + out.mean.detach().mul_scalar(momentum);
-    let var =
-        var.mul_scalar(1.0 - momentum) + out.variance.detach().mul_scalar(momentum * unbiased);
+    let mean = mean.mul_scalar(1.0 - momentum) + out.mean.clone().detach().mul_scalar(momentum);
+    let var = var.mul_scalar(1.0 - momentum)
+        + out.variance.clone().detach().mul_scalar(momentum * unbiased);
     bn.running_mean.update(mean.detach());
     bn.running_var.update(var.detach());
-    out.output
 }
 
 #[cfg(test)]

@@ -1,10 +1,9 @@
 use burn::nn::conv::Conv1d;
 use burn::prelude::*;
-use burn::tensor::activation::relu;
 
 use super::conv_bn_relu_res1d::conv1;
 use cfi2p_kernels::index::gather_columns;
-use cfi2p_kernels::{group_softmax_sum, pointwise_conv1d};
+use cfi2p_kernels::{conv_relu_conv, folded_projections, group_softmax_sum, pointwise_conv1d};
 
 /// Attentive aggregation, the reference `GroupPointTransformer(d, d)` (`PointNN.py`): pools
 /// variable-size groups of members (points) into their centres (nodes) with vector attention
@@ -34,7 +33,7 @@ impl ConvReluConv1d {
     /// - `x`: `[B, Cin, N]`
     /// - output: `[B, Cout, N]`
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        pointwise_conv1d(&self.m2, relu(pointwise_conv1d(&self.m0, x)))
+        conv_relu_conv(&self.m0, &self.m2, x)
     }
 }
 
@@ -103,11 +102,10 @@ impl GroupPointTransformer {
     ) -> Tensor<3> {
         let [_, d, _] = xyz_features.dims();
         let num_groups = node.dims()[2];
-        let x = pointwise_conv1d(&self.fc1_0, xyz_features); // [B, d, N]
+        // k = w_ks(fc1_0(f)), v = w_vs(fc1_0(f)), each [B, d, N]
+        let [k, v] = folded_projections(&self.fc1_0, [&self.w_ks, &self.w_vs], xyz_features);
         let xx = pointwise_conv1d(&self.fc1_1, node_features.clone()); // [B, d, G]
         let q = gather_columns(pointwise_conv1d(&self.w_qs, xx), idx.clone()); // [B, d, N]
-        let k = pointwise_conv1d(&self.w_ks, x.clone());
-        let v = pointwise_conv1d(&self.w_vs, x);
         let centers = gather_columns(node, idx.clone()); // [B, 3, N]
         let pos_enc = self.fc_delta.forward(xyz - centers); // [B, d, N]
         // both sums before fc_gamma, so its two [B, d, N] activations are not live beside v

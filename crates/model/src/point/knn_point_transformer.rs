@@ -1,9 +1,8 @@
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::activation::relu;
 
 use cfi2p_kernels::index::gather_rows;
-use cfi2p_kernels::neighbour_softmax_sum;
+use cfi2p_kernels::{linear_relu_linear, neighbour_softmax_sum};
 
 use crate::ops::knn_indices;
 
@@ -35,7 +34,7 @@ impl LinearReluLinear {
     /// - `x`: `[..., Cin]`
     /// - output: `[..., Cout]`
     pub fn forward<const D: usize>(&self, x: Tensor<D>) -> Tensor<D> {
-        self.m2.forward(relu(self.m0.forward(x)))
+        linear_relu_linear(&self.m0, &self.m2, x)
     }
 }
 

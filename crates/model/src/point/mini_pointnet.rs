@@ -4,9 +4,9 @@ use burn::prelude::*;
 
 use super::conv_bn_relu_res1d::conv1;
 use crate::image::LEAKY_SLOPE;
-use cfi2p_kernels::{leaky_relu, pointwise_conv1d};
+use cfi2p_kernels::{conv_bn_leaky, leaky_relu, pointwise_conv1d};
 
-use crate::ops::batch_norm;
+use crate::ops::{batch_norm, is_training, update_running_statistics};
 
 /// Reference `MiniPointNet(cin, cout)`: three `[Conv1d k=1 → BN1d → LeakyReLU(0.2)]`,
 /// widths cin→cout, cout→cout, cout→cout.
@@ -33,7 +33,17 @@ impl ConvBnAct1d {
     /// - `x`: `[B, Cin, N]`
     /// - output: `[B, Cout, N]`
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        leaky_relu(batch_norm(&self.m1, pointwise_conv1d(&self.m0, x)), LEAKY_SLOPE)
+        if !is_training(&self.m1, &x) {
+            return leaky_relu(batch_norm(&self.m1, pointwise_conv1d(&self.m0, x)), LEAKY_SLOPE);
+        }
+        // in training, one kernel op (the batch norm's input is not kept for the backward)
+        let [b, _, n] = x.dims();
+        let cout = self.m1.gamma.dims()[0];
+        let bn = &self.m1;
+        let out =
+            conv_bn_leaky(&self.m0, x, bn.gamma.val(), bn.beta.val(), bn.epsilon, LEAKY_SLOPE);
+        update_running_statistics(bn, &out, &[b, cout, n]);
+        out.output
     }
 }
 

@@ -1,6 +1,7 @@
 use burn::nn::{LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::activation::{elu, relu};
+use burn::tensor::activation::elu;
+use cfi2p_kernels::relu;
 
 /// LoFTR-style linear-attention encoder layer (reference `LinearAttention.py`), `x` attending
 /// to `y`: `φ(z) = elu(z) + 1`, `msg = LN_a(merge(heads))`, `out = x + LN_b(MLP([x ‖ msg]))`.
