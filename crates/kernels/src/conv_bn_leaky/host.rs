@@ -109,7 +109,8 @@ pub(super) fn conv_bn_leaky_train(
                     let v = (*d - m) * scale + beta;
                     let neg = -v;
                     let passed = neg.is_nan() || neg > 0.0;
-                    *d = v + if passed { neg } else { 0.0 } * s;
+                    let r = if passed { neg } else { 0.0 };
+                    *d = v + r * s;
                     bits[i / 64] |= u64::from(passed) << (i % 64);
                 }
             },
