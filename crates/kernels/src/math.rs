@@ -1,6 +1,13 @@
 //! Scalar building blocks of the host loops: branch-free exps that vectorise (f32 and f64),
 //! and a lane-split reduction.
 
+/// Whether flex's `relu` keeps `v` (and its `relu_backward` passes the gradient there):
+/// positive or NaN.
+#[inline(always)]
+pub(crate) fn relu_passes(v: f32) -> bool {
+    v.is_nan() || v > 0.0
+}
+
 /// `e^x` for x ≤ 0 (clamped below at −87, where it is below f32's normal range): 2^n · p(r)
 /// with a degree-6 polynomial on |r| ≤ ln2/2 (relative error ~2e-7). NaN stays NaN.
 #[inline(always)]

@@ -53,6 +53,32 @@ pub(super) fn map_rows(dims: [usize; 3], f: impl Fn(usize, usize, &mut [f32]) + 
     out
 }
 
+/// The batch statistics over `[B, C, S]` data: the per-channel mean and biased variance (f64),
+/// and the mean and 1/√(σ² + ε) in f32 for the normalisation. Two passes (the mean, then the
+/// centred sum of squares), f64 sums per (sample, channel) row.
+pub(crate) fn statistics(
+    z: &[f32],
+    dims: [usize; 3],
+    epsilon: f64,
+) -> (Vec<f64>, Vec<f64>, Vec<f32>, Vec<f32>) {
+    let [b, c, s] = dims;
+    let row = |bi: usize, ch: usize| (bi * c + ch) * s..(bi * c + ch + 1) * s;
+    let sums = per_channel(dims, |bi, ch| {
+        let zs = &z[row(bi, ch)];
+        (lane_sum(zs, zs, |v, _| v), 0.0)
+    });
+    let count = (b * s) as f64;
+    let mean: Vec<f64> = sums.iter().map(|v| v.0 / count).collect();
+    let sq = per_channel(dims, |bi, ch| {
+        let (m, zs) = (mean[ch] as f32, &z[row(bi, ch)]);
+        (lane_sum(zs, zs, |v, _| (v - m) * (v - m)), 0.0)
+    });
+    let variance: Vec<f64> = sq.iter().map(|v| v.0 / count).collect();
+    let mean_f = mean.iter().map(|&m| m as f32).collect();
+    let inv_std = variance.iter().map(|&v| (1.0 / (v + epsilon).sqrt()) as f32).collect();
+    (mean, variance, mean_f, inv_std)
+}
+
 /// Training-mode batch norm over dim 1 (statistics over every other dim) as host loops on flex
 /// autodiff, its backward [`super::backward::BatchNormBackward`]; `None` for a rank below 2.
 /// Statistics accumulate in f64 per (sample, channel) row.
@@ -77,21 +103,7 @@ pub(super) fn batch_norm_train<const D: usize>(
     let (x, gamma, beta) = (into_ad(x.clone()), into_ad(gamma.clone()), into_ad(beta.clone()));
     let xc = contiguous(x.primitive());
     let xs = host_f32(&xc);
-    let row = |bi: usize, ch: usize| (bi * c + ch) * s..(bi * c + ch + 1) * s;
-    // two-pass statistics: the mean, then the centred sum of squares
-    let sums = per_channel(dims, |bi, ch| {
-        let xs = &xs[row(bi, ch)];
-        (lane_sum(xs, xs, |x, _| x), 0.0)
-    });
-    let n = (b * s) as f64;
-    let mean: Vec<f64> = sums.iter().map(|v| v.0 / n).collect();
-    let sq = per_channel(dims, |bi, ch| {
-        let (m, xs) = (mean[ch] as f32, &xs[row(bi, ch)]);
-        (lane_sum(xs, xs, |x, _| (x - m) * (x - m)), 0.0)
-    });
-    let variance: Vec<f64> = sq.iter().map(|v| v.0 / n).collect();
-    let mean_f: Vec<f32> = mean.iter().map(|&m| m as f32).collect();
-    let inv_std: Vec<f32> = variance.iter().map(|&v| (1.0 / (v + epsilon).sqrt()) as f32).collect();
+    let (mean, variance, mean_f, inv_std) = statistics(xs, dims, epsilon);
     let gc = contiguous(gamma.primitive());
     let bc = contiguous(beta.primitive());
     let (gs, bs) = (host_f32(&gc), host_f32(&bc));

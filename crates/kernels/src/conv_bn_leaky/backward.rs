@@ -109,7 +109,8 @@ impl Backward<Flex, 5> for ConvBnLeakyBackward {
             grads.register::<Flex>(node.id, flex_from_vec(dw, vec![cout * cin]));
         }
         if let Some(node) = node_x {
-            let dx = input_gradient(&t.w, &dz, t.sizes);
+            let mut dx = vec![0f32; b * cin * n];
+            input_gradient(&t.w, &dz, t.sizes, &mut dx);
             grads.register::<Flex>(node.id, flex_from_vec(dx, vec![b, cin, n]));
         }
     }
@@ -137,12 +138,12 @@ pub(crate) fn weight_gradient(dz: &[f32], x: &[f32], [b, cin, cout, n]: [usize; 
     dw
 }
 
-/// `dx[b] = Wᵀ · dz[b]` (`[B, Cin, N]`), in row blocks of input channels.
-pub(crate) fn input_gradient(w: &[f32], dz: &[f32], [b, cin, cout, n]: [usize; 4]) -> Vec<f32> {
+/// `dx[b] = Wᵀ · dz[b]` into `dx` (`[B, Cin, N]`, overwritten), in row blocks of input
+/// channels.
+pub(crate) fn input_gradient(w: &[f32], dz: &[f32], [_, cin, cout, n]: [usize; 4], dx: &mut [f32]) {
     const ROWS: usize = 16;
-    let mut dx = vec![0f32; b * cin * n];
     if n == 0 {
-        return dx;
+        return;
     }
     dx.par_chunks_mut(cin * n).enumerate().for_each(|(bi, dxb)| {
         let dzb = &dz[bi * cout * n..(bi + 1) * cout * n];
@@ -151,5 +152,4 @@ pub(crate) fn input_gradient(w: &[f32], dz: &[f32], [b, cin, cout, n]: [usize; 4
             gemm([rows, cout, n], &w[blk * ROWS..], (1, cin), dzb, (n, 1), 0.0, dst);
         });
     });
-    dx
 }

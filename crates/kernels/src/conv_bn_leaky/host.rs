@@ -11,9 +11,10 @@ use burn_dispatch::backends::autodiff::ops::{Backward, OpsKind};
 use rayon::prelude::*;
 
 use super::backward::{ConvBnLeakyBackward, ConvBnLeakyTape};
-use crate::batch_norm::host::{lane_sum, per_channel};
+use crate::batch_norm::host::statistics;
 use crate::flex::{contiguous, flex_from_vec, from_ad, host_f32, into_ad};
 use crate::gemm::gemm;
+use crate::math::relu_passes;
 
 /// Output rows (channels) per product task: a sample's product splits into `Cout / ROWS`
 /// independent GEMMs, enough work items for two cores at B = 1.
@@ -44,31 +45,6 @@ pub(crate) fn product(
         });
     });
     z
-}
-
-/// The per-channel mean (f64) and 1/√(σ² + ε) with the biased variance, two passes as
-/// `batch_norm_train`'s host kernel.
-pub(super) fn statistics(
-    z: &[f32],
-    dims: [usize; 3],
-    epsilon: f64,
-) -> (Vec<f64>, Vec<f64>, Vec<f32>, Vec<f32>) {
-    let [b, c, s] = dims;
-    let row = |bi: usize, ch: usize| (bi * c + ch) * s..(bi * c + ch + 1) * s;
-    let sums = per_channel(dims, |bi, ch| {
-        let zs = &z[row(bi, ch)];
-        (lane_sum(zs, zs, |v, _| v), 0.0)
-    });
-    let count = (b * s) as f64;
-    let mean: Vec<f64> = sums.iter().map(|v| v.0 / count).collect();
-    let sq = per_channel(dims, |bi, ch| {
-        let (m, zs) = (mean[ch] as f32, &z[row(bi, ch)]);
-        (lane_sum(zs, zs, |v, _| (v - m) * (v - m)), 0.0)
-    });
-    let variance: Vec<f64> = sq.iter().map(|v| v.0 / count).collect();
-    let mean_f = mean.iter().map(|&m| m as f32).collect();
-    let inv_std = variance.iter().map(|&v| (1.0 / (v + epsilon).sqrt()) as f32).collect();
-    (mean, variance, mean_f, inv_std)
 }
 
 /// The fused op on flex autodiff (the caller checks the device).
@@ -108,7 +84,7 @@ pub(super) fn conv_bn_leaky_train(
                 for (i, d) in dst.iter_mut().enumerate() {
                     let v = (*d - m) * scale + beta;
                     let neg = -v;
-                    let passed = neg.is_nan() || neg > 0.0;
+                    let passed = relu_passes(neg);
                     let r = if passed { neg } else { 0.0 };
                     *d = v + r * s;
                     bits[i / 64] |= u64::from(passed) << (i % 64);

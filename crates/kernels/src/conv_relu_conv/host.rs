@@ -16,12 +16,12 @@ use crate::batch_norm::host::lane_sum;
 use crate::conv_bn_leaky::backward::{input_gradient, weight_gradient};
 use crate::conv_bn_leaky::host::product;
 use crate::flex::{contiguous, flex_from_vec, from_ad, host_f32, into_ad};
+use crate::math::relu_passes;
 
 /// flex's `relu`: NaN kept, everything not above 0 to 0.
 fn relu_in_place(h: &mut [f32]) {
-    h.par_chunks_mut(1 << 14).for_each(|c| {
-        c.iter_mut().for_each(|v| *v = if v.is_nan() || *v > 0.0 { *v } else { 0.0 })
-    });
+    h.par_chunks_mut(1 << 14)
+        .for_each(|c| c.iter_mut().for_each(|v| *v = if relu_passes(*v) { *v } else { 0.0 }));
 }
 
 /// `relu(W0 · x_b + b0)` of one sample, `[H, N]`.
@@ -76,10 +76,11 @@ impl Backward<Flex, 5> for ConvReluConvBackward {
             add(&mut dw2, weight_gradient(gb, &hb, [1, h, cout, n]));
             row_sums(gb, &mut db2);
             // dZ0 = (W2ᵀ · dY) where the ReLU passed (flex's relu_backward on its output)
-            let mut dz = input_gradient(&t.w2, gb, [1, h, cout, n]);
+            let mut dz = vec![0f32; h * n];
+            input_gradient(&t.w2, gb, [1, h, cout, n], &mut dz);
             dz.par_chunks_mut(1 << 14).zip(hb.par_chunks(1 << 14)).for_each(|(d, hv)| {
                 for (d, &v) in d.iter_mut().zip(hv) {
-                    if !(v.is_nan() || v > 0.0) {
+                    if !relu_passes(v) {
                         *d = 0.0;
                     }
                 }
@@ -88,8 +89,8 @@ impl Backward<Flex, 5> for ConvReluConvBackward {
             add(&mut dw0, weight_gradient(&dz, xb, [1, cin, h, n]));
             row_sums(&dz, &mut db0);
             if let Some(dx) = dx.as_mut() {
-                let part = input_gradient(&t.w0, &dz, [1, cin, h, n]);
-                dx[bi * cin * n..(bi + 1) * cin * n].copy_from_slice(&part);
+                let dxb = &mut dx[bi * cin * n..(bi + 1) * cin * n];
+                input_gradient(&t.w0, &dz, [1, cin, h, n], dxb);
             }
         }
         let f32s = |v: Vec<f64>| v.into_iter().map(|s| s as f32).collect::<Vec<f32>>();

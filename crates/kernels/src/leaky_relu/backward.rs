@@ -17,6 +17,7 @@ use burn_dispatch::backends::autodiff::ops::{Backward, Ops, OpsKind};
 use rayon::prelude::*;
 
 use crate::flex::{contiguous, flex_from_vec, from_ad, host_f32, into_ad};
+use crate::math::relu_passes;
 
 /// Elements per work item (a multiple of the mask's 64-bit words).
 const CHUNK: usize = 1 << 14;
@@ -80,7 +81,7 @@ pub(super) fn leaky_relu_train<const D: usize>(x: &Tensor<D>, slope: f64) -> Ten
                 for (i, (d, &v)) in dst.iter_mut().zip(src).enumerate() {
                     // flex's relu(−x): NaN kept, non-positive to 0
                     let neg = -v;
-                    let passed = neg.is_nan() || neg > 0.0;
+                    let passed = relu_passes(neg);
                     let r = if passed { neg } else { 0.0 };
                     *d = v + r * s;
                     bits |= u64::from(passed) << i;

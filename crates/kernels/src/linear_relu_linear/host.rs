@@ -15,6 +15,7 @@ use rayon::prelude::*;
 
 use crate::flex::{contiguous, flex_from_vec, from_ad, host_f32, into_ad};
 use crate::gemm::gemm;
+use crate::math::relu_passes;
 
 /// Tokens per work item.
 const ROWS: usize = 4096;
@@ -40,7 +41,7 @@ fn hidden(t: &Tape, xc: &[f32], rows: usize) -> Vec<f32> {
     for r in hc.chunks_mut(h) {
         for (v, b) in r.iter_mut().zip(&t.b0) {
             let z = *v + b;
-            *v = if z.is_nan() || z > 0.0 { z } else { 0.0 };
+            *v = if relu_passes(z) { z } else { 0.0 };
         }
     }
     hc
@@ -89,7 +90,7 @@ impl Backward<Flex, 5> for LinearReluLinearBackward {
             let mut dz = vec![0f32; rows * h];
             gemm([rows, cout, h], gc, (cout, 1), &t.w2, (1, cout), 0.0, &mut dz);
             dz.iter_mut().zip(&hc).for_each(|(d, &v)| {
-                if !(v.is_nan() || v > 0.0) {
+                if !relu_passes(v) {
                     *d = 0.0;
                 }
             });
