@@ -21,6 +21,7 @@ use std::time::Instant;
 use burn::optim::GradientsParams;
 use burn::prelude::*;
 use burn::tensor::Distribution;
+use cfi2p_kernels::optimal_transport::log_domain_items;
 use cfi2p_kernels::readback::{self, Readbacks};
 use cfi2p_model::coarse::{CoarseInput, CoarseOutput};
 use cfi2p_model::fine::{
@@ -298,16 +299,22 @@ fn bench_fine_train(
     }
     let batch = replicate(input, b, &ad);
     let mut ot_shape = [0; 3];
+    let (mut ot_items, log_items_before) = (0, log_domain_items());
     let (model, times) =
         timed_steps(model, 5e-4, runs, &format!("fine step B = {b}"), |m, step| {
             let replay = SamplingReplay { seed: step as u64, ..Default::default() };
             let out = m.forward(batch.clone(), &Candidates::Predicted, &replay);
             let [_, m1, n1] = out.fine_log_assign.dims();
             ot_shape = [out.sampling.b_idx.len(), m1 - 1, n1 - 1];
+            ot_items += ot_shape[0];
             out.fine_log_assign.mean()
         });
     let candidates = ot_shape[0];
     times.report(&format!("fine training step B = {b} (L = {candidates})"), b);
+    println!(
+        "fine OT items in the log domain (the slow path), all steps: {} of {ot_items}",
+        log_domain_items() - log_items_before
+    );
     println!("peak RSS after the fine step: {:.0} MiB", peak_rss_mib());
     fine_train_breakdown(&model, &batch);
     fine_ot_alone(&ad, ot_shape, config.sinkhorn_iters);
@@ -370,6 +377,7 @@ fn fine_train_breakdown(model: &FineI2P, batch: &FineInput) {
         pix: tokens.pix.clone().detach().require_grad(),
         pts: tokens.pts.clone().detach().require_grad(),
     };
+    let log_items_before = log_domain_items();
     let t = Instant::now();
     let (matched, _) = model.match_candidates(
         detached,
@@ -380,6 +388,7 @@ fn fine_train_breakdown(model: &FineI2P, batch: &FineInput) {
     let loss = matched.fine_log_assign.mean();
     let _ = readback::scalar(loss.clone());
     let t_match = t.elapsed().as_secs_f64();
+    let log_items = log_domain_items() - log_items_before;
     let t = Instant::now();
     let _ = loss.backward();
     let t_match_bwd = t.elapsed().as_secs_f64();
@@ -392,7 +401,8 @@ fn fine_train_breakdown(model: &FineI2P, batch: &FineInput) {
     let _ = loss.backward();
     let t_bwd = t.elapsed().as_secs_f64();
     println!(
-        "fine step breakdown (forward): frozen coarse {t_coarse:.3} s, features {t_feat:.3} s, sampling+gather {t_sample:.3} s, masked blocks + OT {t_match:.3} s"
+        "fine step breakdown (forward): frozen coarse {t_coarse:.3} s, features {t_feat:.3} s, sampling+gather {t_sample:.3} s, masked blocks + OT {t_match:.3} s ({log_items} of {} OT items in the log domain)",
+        sampling.b_idx.len()
     );
     println!(
         "fine step breakdown (backward, each after its own forward): masked blocks + OT alone {t_match_bwd:.3} s, the whole fine stage {t_bwd:.3} s"
@@ -403,29 +413,35 @@ fn fine_train_breakdown(model: &FineI2P, batch: &FineInput) {
 /// `[L, k·p², n]`, masked rows and columns as the stage writes them): the part of the fine
 /// step that the masked blocks do not account for.
 fn fine_ot_alone(ad: &Device, [l, m, n]: [usize; 3], iters: usize) {
-    let scores = Tensor::<3>::random([l, m, n], Distribution::Normal(0.0, 3.0), ad);
-    // a quarter of the pixels and points invalid, as random patch fills and short sets give
-    let rows = Tensor::<3>::random([l, m, 1], Distribution::Default, ad).lower_elem(0.25);
-    let cols = Tensor::<3>::random([l, 1, n], Distribution::Default, ad).lower_elem(0.25);
-    let scores = scores
-        .mask_fill(rows.expand([l, m, n]), -1e6)
-        .mask_fill(cols.expand([l, m, n]), -1e6)
-        .detach()
-        .require_grad();
-    let alpha = Tensor::<1>::from_floats([1.0], ad).require_grad();
-    for step in 0..2 {
-        let t = Instant::now();
-        let z = cfi2p_kernels::log_optimal_transport(scores.clone(), alpha.clone(), iters);
-        let loss = z.mean();
-        let _ = readback::scalar(loss.clone());
-        let t_fwd = t.elapsed().as_secs_f64();
-        let grads = loss.backward();
-        let _ = scores.grad(&grads).map(|g| g.into_data());
-        let t_bwd = t.elapsed().as_secs_f64() - t_fwd;
-        if step == 1 {
-            println!(
-                "fine OT alone under autodiff (L = {l}, {m} × {n}, {iters} iterations): forward {t_fwd:.3} s, backward {t_bwd:.3} s"
-            );
+    // spread 3: fresh weights; 150: scores spanning ~1000, as sharp trained fine scores do
+    // (beyond one exp-domain frame: the scalings are absorbed, or the item runs the log domain)
+    for spread in [3.0, 150.0] {
+        let scores = Tensor::<3>::random([l, m, n], Distribution::Normal(0.0, spread), ad);
+        // a quarter of the pixels and points invalid, as random patch fills and short sets give
+        let rows = Tensor::<3>::random([l, m, 1], Distribution::Default, ad).lower_elem(0.25);
+        let cols = Tensor::<3>::random([l, 1, n], Distribution::Default, ad).lower_elem(0.25);
+        let scores = scores
+            .mask_fill(rows.expand([l, m, n]), -1e6)
+            .mask_fill(cols.expand([l, m, n]), -1e6)
+            .detach()
+            .require_grad();
+        let alpha = Tensor::<1>::from_floats([1.0], ad).require_grad();
+        for step in 0..2 {
+            let log_items_before = log_domain_items();
+            let t = Instant::now();
+            let z = cfi2p_kernels::log_optimal_transport(scores.clone(), alpha.clone(), iters);
+            let loss = z.mean();
+            let _ = readback::scalar(loss.clone());
+            let t_fwd = t.elapsed().as_secs_f64();
+            let log_items = log_domain_items() - log_items_before;
+            let grads = loss.backward();
+            let _ = scores.grad(&grads).map(|g| g.into_data());
+            let t_bwd = t.elapsed().as_secs_f64() - t_fwd;
+            if step == 1 {
+                println!(
+                    "fine OT alone under autodiff (L = {l}, {m} × {n}, {iters} iterations, scores N(0, {spread})): forward {t_fwd:.3} s, backward {t_bwd:.3} s, {log_items} items in the log domain"
+                );
+            }
         }
     }
 }

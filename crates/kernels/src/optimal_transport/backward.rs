@@ -1,13 +1,15 @@
 //! The backward pass of [`super::train`]: the unrolled iterations in reverse, every
-//! log-sum-exp's softmax recomputed from `K` and the kept scalings.
+//! log-sum-exp's softmax recomputed from `K` (formed again from the couplings, frame by
+//! frame) and the kept scalings.
 //!
-//! With `u^t = ln a^t − s`, `v^t = ln b^t`, the column update `v^t_j = ln ν_j − LSE_i(C_ij +
-//! u^t_i)` has the softmax `Q_ij = K_ij a^t_i b^t_j / ν_j`, the row update `u^t_i = ln μ_i −
-//! LSE_j(C_ij + v^{t−1}_j)` has `R_ij = K_ij a^t_i b^{t−1}_j / μ_i`. Going back from
-//! `g_u = Σ_j G_ij`, `g_v = Σ_i G_ij` (the output is `C + u^T + v^T − norm`), each iteration
+//! With `u^t_i = ln a^t_i − r_i` (`r_i` the row shift of `K`), `v^t = ln b^t`, the column
+//! update `v^t_j = ln ν_j − LSE_i(C_ij + u^t_i)` has the softmax `Q_ij = K_ij a^t_i b^t_j /
+//! ν_j`, the row update `u^t_i = ln μ_i − LSE_j(C_ij + v^{t−1}_j)` has `R_ij = K_ij a^t_i
+//! b^{t−1}_j / μ_i`. Going back from `g_u = Σ_j G_ij`, `g_v = Σ_i G_ij` (the output is `C +
+//! u^T + v^T − norm`), each iteration
 //! gives `g_u ← g_u − Q·g_v`, `g_v ← −Rᵀ·g_u` and adds `−Q ⊙ g_v − R ⊙ g_u` to `dC = G`. Both
-//! products are written as `K ⊙ (a βᵀ + α bᵀ)`, accumulated over the iterations and applied
-//! once: one pass over `K` per iteration.
+//! products are written as `K ⊙ (a βᵀ + α bᵀ)`, accumulated over a frame's iterations and
+//! applied once per frame: one pass over `K` per iteration.
 
 use std::sync::Arc;
 
@@ -18,7 +20,7 @@ use burn_dispatch::backends::autodiff::ops::{Backward, Ops};
 use multiversion::multiversion;
 use rayon::prelude::*;
 
-use super::host::{dot, marginals};
+use super::host::{ScaledItem, dot, kernel_matrix, marginals};
 use super::train::{ItemTape, SinkhornTape};
 use crate::flex::{contiguous, flex_from_vec, host_f32};
 use crate::math::exp_f64;
@@ -49,7 +51,7 @@ impl Backward<Flex, 2> for LogOtBackward {
                 let g = &g[item * m1 * n1..(item + 1) * m1 * n1];
                 let dims = ([m, n, iters], marginals);
                 match item_tape {
-                    ItemTape::Scaled { k, a, b } => backward_item(g, k, a, b, dims, ds),
+                    ItemTape::Scaled(scaled) => backward_item(g, scaled, dims, ds),
                     ItemTape::Log { c, u, v } => backward_item_log(g, c, u, v, dims, ds),
                 }
             })
@@ -65,24 +67,37 @@ impl Backward<Flex, 2> for LogOtBackward {
 }
 
 /// One item: writes `dC` of the real entries into `ds` (`[m, n]`) and returns the dustbin
-/// entries' sum (the slack score's gradient).
+/// entries' sum (the slack score's gradient). `K` is formed again for each frame, newest
+/// first, and the products accumulated under it applied when the iterations leave it.
 #[multiversion(targets("x86_64+avx512f+avx2+fma", "x86_64+avx2+fma", "aarch64+neon"))]
 fn backward_item(
     g: &[f32],
-    k: &[f64],
-    a: &[f64],
-    b: &[f64],
+    item: &ScaledItem,
     ([m, n, iters], ([mu, mu_bin], [nu, nu_bin])): ([usize; 3], ([f64; 2], [f64; 2])),
     ds: &mut [f32],
 ) -> f64 {
     let (m1, n1) = (m + 1, n + 1);
+    let ScaledItem { c, frames, a, b } = item;
     let (mut gu, mut gv) = output_sums(g, [m1, n1]);
-    let mut acc = vec![0f64; m1 * n1];
+    let mut frame = item.frame_of(iters);
+    let mut k = vec![0f64; m1 * n1];
+    kernel_matrix(c, &frames[frame], &mut k);
+    // Σ_t (Q ⊙ g_v + R ⊙ g_u) of the frames left behind, and the current frame's without K
+    let (mut dc, mut acc) = (vec![0f64; m1 * n1], vec![0f64; m1 * n1]);
     let mut beta = vec![0f64; n1];
-    let mut kta = vec![0f64; n1];
+    let (ones, mut kta) = (vec![1f64; n1], vec![0f64; n1]);
     for t in (1..=iters).rev() {
+        if t < frames[frame].start {
+            for ((d, x), &kv) in dc.iter_mut().zip(&mut acc).zip(&k) {
+                *d += *x * kv;
+                *x = 0.0;
+            }
+            frame -= 1;
+            kernel_matrix(c, &frames[frame], &mut k);
+        }
         let a_t = &a[(t - 1) * m1..t * m1];
-        let (b_prev, b_t) = (&b[(t - 1) * n1..t * n1], &b[t * n1..(t + 1) * n1]);
+        let b_prev = if t == frames[frame].start { &ones[..] } else { &b[(t - 1) * n1..t * n1] };
+        let b_t = &b[t * n1..(t + 1) * n1];
         for (j, be) in beta.iter_mut().enumerate() {
             *be = gv[j] * b_t[j] / if j < n { nu } else { nu_bin };
         }
@@ -103,11 +118,11 @@ fn backward_item(
         }
         gu.fill(0.0);
     }
-    // the products were accumulated without K: apply it once
-    for (x, &kv) in acc.iter_mut().zip(k) {
-        *x *= kv;
+    // the products were accumulated without K: apply it once per frame
+    for ((d, &x), &kv) in dc.iter_mut().zip(&acc).zip(&k) {
+        *d += x * kv;
     }
-    write_gradients(g, &acc, [m, n], ds)
+    write_gradients(g, &dc, [m, n], ds)
 }
 
 /// [`backward_item`] for an item of [`super::host::forward_item_log`]: `Q_ij = e^(C_ij + u^t_i +

@@ -17,10 +17,29 @@ pub mod reference;
 #[cfg(feature = "flex")]
 mod train;
 
+use std::sync::atomic::{AtomicU64, Ordering};
+
 use burn::prelude::*;
 
 #[cfg(feature = "host")]
 use crate::target::Target;
+
+/// Items the host and training kernels have run in the log domain since the process started
+/// (their scalings would have left the exp domain's range): the slow path, counted so the
+/// bench can say how often a step takes it.
+static LOG_DOMAIN_ITEMS: AtomicU64 = AtomicU64::new(0);
+
+/// How many items [`log_optimal_transport`] has run in the log domain so far in this process
+/// (the host and training kernels' slow path; the composition's calls are not counted).
+pub fn log_domain_items() -> u64 {
+    LOG_DOMAIN_ITEMS.load(Ordering::Relaxed)
+}
+
+/// Counts one item run in the log domain.
+#[cfg(feature = "host")]
+fn count_log_domain_item() {
+    LOG_DOMAIN_ITEMS.fetch_add(1, Ordering::Relaxed);
+}
 
 /// SuperGlue's `log_optimal_transport`: scores augmented with a dustbin row and column of the
 /// slack score `alpha`, `iters` Sinkhorn iterations (rows, then columns), `log((m+n)·P)`.
@@ -77,7 +96,7 @@ mod tests {
 
     #[cfg(feature = "host")]
     #[test]
-    fn host_kernel_runs_scores_beyond_the_scalings_range_in_the_log_domain() {
+    fn host_kernel_matches_the_reference_on_scores_spanning_thousands() {
         use super::reference::log_optimal_transport_tensor;
         let device = Device::flex();
         let scores = Tensor::<3>::random([2, 7, 10], Distribution::Normal(0.0, 400.0), &device);
@@ -164,34 +183,109 @@ mod tests {
         }
     }
 
+    /// Whether each item of `scores` stays in the exp domain's range ([`host::forward_item`]),
+    /// and in how many frames of `K`.
+    #[cfg(feature = "flex")]
+    fn in_scaled_range(scores: &Tensor<3>, alpha: f64, iters: usize) -> Vec<(bool, usize)> {
+        let [b, m, n] = scores.dims();
+        let (m1, n1) = (m + 1, n + 1);
+        let s = scores.clone().into_data().convert::<f32>().try_into_vec::<f32>().unwrap();
+        (0..b)
+            .map(|item| {
+                let mut tape = host::ScaledItem::new([m, n, iters]);
+                let mut out = vec![0f32; m1 * n1];
+                let src = &s[item * m * n..(item + 1) * m * n];
+                let ok = host::forward_item(src, alpha, [m, n, iters], &mut tape, &mut out);
+                (ok, tape.frames.len())
+            })
+            .collect()
+    }
+
+    /// Rows 600 apart (a span of ~6000, the fine stage's masked rows and columns included):
+    /// with one shift for the item, every row but the top one would have K ≈ 0 and its scaling
+    /// would overflow; each row shifted by its own maximum, the exp domain holds.
+    #[cfg(feature = "flex")]
+    #[test]
+    fn rows_far_apart_stay_in_the_exp_domain_and_match_the_log_domain() {
+        use crate::testing::rel_diff;
+        let device = Device::flex().autodiff();
+        let [b, m, n] = [3, 11, 7];
+        let offsets: Vec<f32> = (0..m).map(|i| 600.0 * i as f32).collect();
+        let offsets = Tensor::<1>::from_floats(offsets.as_slice(), &device).reshape([1, m, 1]);
+        let scores = (masked_scores(&device, [b, m, n], 3.0).detach() + offsets.expand([b, m, n]))
+            .detach()
+            .require_grad();
+        let iters = 50;
+        assert_eq!(in_scaled_range(&scores, 0.8, iters), vec![(true, 1); b]);
+        let alpha = Tensor::<1>::from_floats([0.8], &device).require_grad();
+        let scaled = train::train_in(&scores, &alpha, iters, train::Domain::ScaledFirst).unwrap();
+        let log = train::train_in(&scores, &alpha, iters, train::Domain::Log).unwrap();
+        log.clone().into_data().assert_approx_eq::<f32>(
+            &scaled.clone().into_data(),
+            Tolerance::absolute(1e-3).set_relative(1e-6),
+        );
+        let w = Tensor::<3>::random([b, m + 1, n + 1], Distribution::Default, &device);
+        let g_log = (log * w.clone()).sum().backward();
+        let g_scaled = (scaled * w).sum().backward();
+        let (ds, ds_scaled) = (scores.grad(&g_log).unwrap(), scores.grad(&g_scaled).unwrap());
+        assert!(rel_diff(ds, ds_scaled) < DOMAINS_TOL, "scores");
+        let (da, da_scaled) = (alpha.grad(&g_log).unwrap(), alpha.grad(&g_scaled).unwrap());
+        assert!(rel_diff(da, da_scaled) < DOMAINS_TOL, "slack");
+    }
+
     /// The reference's f32 log-sum-exps on scores of magnitude ~1000: each carries ~1e-4
     /// absolute rounding (f32's resolution there), which the softmaxes of its backward scale.
     #[cfg(feature = "flex")]
     const WIDE_SPAN_TOL: f32 = 2e-3;
 
+    /// The exp-domain iterations with their scalings absorbed against the log-domain ones,
+    /// both f64, on scores of magnitude 1000: their sums differ in rounding only, but each
+    /// absorption rounds the frame's potentials (~1e-16 of 1000) into every later entry.
+    #[cfg(feature = "flex")]
+    const ABSORBED_TOL: f32 = 1e-5;
+
     #[cfg(feature = "flex")]
     #[test]
-    fn scores_beyond_the_scalings_range_run_the_log_domain_and_match_the_reference() {
+    fn scalings_beyond_their_range_are_absorbed_and_match_the_log_domain_and_the_reference() {
         use super::reference::log_optimal_transport_tensor;
         use crate::testing::rel_diff;
         let device = Device::flex().autodiff();
-        // a span of thousands: the exp-domain scalings would overflow in most rows
-        let [b, m, n] = [2, 9, 8];
-        let scores = masked_scores(&device, [b, m, n], 400.0);
+        // every row prefers the last column, 1000 above the others (and the dustbin): the
+        // rows cannot all be served by it and push their scalings up ~m-fold an iteration,
+        // out of one frame's range within 100 iterations
+        let [b, m, n] = [2, 40, 8];
+        let scores = Tensor::<3>::random([b, m, n], Distribution::Normal(0.0, 3.0), &device)
+            .slice_assign([0..b, 0..m, n - 1..n], Tensor::<3>::full([b, m, 1], 1000.0, &device))
+            .require_grad();
         let alpha = Tensor::<1>::from_floats([0.5], &device).require_grad();
-        let iters = 30;
+        let iters = 100;
+        for (ok, frames) in in_scaled_range(&scores, 0.5, iters) {
+            assert!(ok && frames > 1, "in range through {frames} frames");
+        }
         let ours = log_optimal_transport(scores.clone(), alpha.clone(), iters);
-        let forced = train::train_in(&scores, &alpha, iters, train::Domain::Log).unwrap();
-        assert_eq!(rel_diff(ours.clone(), forced), 0.0, "every item in the log domain");
+        let before = log_domain_items();
+        let log = train::train_in(&scores, &alpha, iters, train::Domain::Log).unwrap();
+        // (other tests of this binary may count theirs meanwhile)
+        assert!(log_domain_items() - before >= b as u64, "each log-domain item counted");
+        log.clone().into_data().assert_approx_eq::<f32>(
+            &ours.clone().into_data(),
+            Tolerance::absolute(1e-3).set_relative(1e-6),
+        );
         let reference = log_optimal_transport_tensor(scores.clone(), alpha.clone(), iters);
         let (p, p_ref) = (ours.clone().exp(), reference.clone().exp());
         p.into_data().assert_approx_eq::<f32>(&p_ref.into_data(), Tolerance::absolute(1e-3));
         let w = Tensor::<3>::random([b, m + 1, n + 1], Distribution::Default, &device);
-        let (g, g_ref) = ((ours * w.clone()).sum().backward(), (reference * w).sum().backward());
-        let (ds, ds_ref) = (scores.grad(&g).unwrap(), scores.grad(&g_ref).unwrap());
-        assert!(rel_diff(ds, ds_ref) < WIDE_SPAN_TOL, "scores");
-        let (da, da_ref) = (alpha.grad(&g).unwrap(), alpha.grad(&g_ref).unwrap());
-        assert!(rel_diff(da, da_ref) < WIDE_SPAN_TOL, "slack");
+        let g = (ours * w.clone()).sum().backward();
+        let g_log = (log * w.clone()).sum().backward();
+        let g_ref = (reference * w).sum().backward();
+        let ds = scores.grad(&g).unwrap();
+        let (ds_log, ds_ref) = (scores.grad(&g_log).unwrap(), scores.grad(&g_ref).unwrap());
+        assert!(rel_diff(ds.clone(), ds_log) < ABSORBED_TOL, "scores, against the log domain");
+        assert!(rel_diff(ds, ds_ref) < WIDE_SPAN_TOL, "scores, against the reference");
+        let da = alpha.grad(&g).unwrap();
+        let (da_log, da_ref) = (alpha.grad(&g_log).unwrap(), alpha.grad(&g_ref).unwrap());
+        assert!(rel_diff(da.clone(), da_log) < ABSORBED_TOL, "slack, against the log domain");
+        assert!(rel_diff(da, da_ref) < WIDE_SPAN_TOL, "slack, against the reference");
     }
 
     #[cfg(feature = "flex")]

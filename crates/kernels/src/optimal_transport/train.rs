@@ -13,17 +13,16 @@ use burn_dispatch::backends::autodiff::checkpoint::strategy::NoCheckpointing;
 use burn_dispatch::backends::autodiff::ops::{Backward, OpsKind};
 use rayon::prelude::*;
 
-use super::host::{forward_item, forward_item_log};
+use super::host::{ScaledItem, forward_item, forward_item_log};
 use crate::flex::{contiguous, flex_from_vec, from_ad, host_f32, into_ad, is_flex_autodiff};
 
 /// What the backward pass needs of one item, in the domain its forward ran in.
 #[derive(Debug)]
 pub(super) enum ItemTape {
-    /// [`forward_item`]: `k = exp(C − max C)` (`[m+1, n+1]`), the row scalings `a^t` (t =
-    /// 1..T, `[T, m+1]`) and the column scalings `b^t` (t = 0..T, `[T+1, n+1]`, `b^0 = 1`).
-    Scaled { k: Vec<f64>, a: Vec<f64>, b: Vec<f64> },
-    /// [`forward_item_log`] (scores beyond the scalings' range): the couplings `c`
-    /// (`[m+1, n+1]`) and the potentials `u^t` (`[T, m+1]`), `v^t` (`[T+1, n+1]`, `v^0 = 0`).
+    /// [`forward_item`]: the couplings, the frames of `K` and every iteration's scalings.
+    Scaled(ScaledItem),
+    /// [`forward_item_log`] (scalings beyond their range even when absorbed): the couplings
+    /// `c` (`[m+1, n+1]`) and the potentials `u^t` (`[T, m+1]`), `v^t` (`[T+1, n+1]`, `v^0 = 0`).
     Log { c: Vec<f64>, u: Vec<f64>, v: Vec<f64> },
 }
 
@@ -84,15 +83,14 @@ pub(super) fn train_in(
         .map(|(item, out)| {
             let src = &src[item * m * n..(item + 1) * m * n];
             let dims = [m, n, iters];
-            let (mut k, mut a, mut b) =
-                (vec![0f64; m1 * n1], vec![0f64; iters * m1], vec![0f64; (iters + 1) * n1]);
-            if domain == Domain::ScaledFirst
-                && forward_item(src, alpha_value, dims, &mut k, &mut a, &mut b, out)
+            let mut item = ScaledItem::new(dims);
+            if domain == Domain::ScaledFirst && forward_item(src, alpha_value, dims, &mut item, out)
             {
-                return Some(ItemTape::Scaled { k, a, b });
+                return Some(ItemTape::Scaled(item));
             }
             // the same buffers hold the couplings and the potentials
-            let (mut c, mut u, mut v) = (k, a, b);
+            super::count_log_domain_item();
+            let ScaledItem { mut c, a: mut u, b: mut v, .. } = item;
             forward_item_log(src, alpha_value, dims, &mut c, &mut u, &mut v, out)
                 .then_some(ItemTape::Log { c, u, v })
         })
