@@ -18,13 +18,17 @@ pub(crate) fn exp_non_positive(x: f32) -> f32 {
     let x = if x < -87.0 { -87.0 } else { x };
     // round to nearest by the 1.5·2^23 trick: `f32::round` is a libm call without SSE4.1
     const ROUND: f32 = 12_582_912.0;
-    let n = (x * std::f32::consts::LOG2_E + ROUND) - ROUND;
+    let shifted = x * std::f32::consts::LOG2_E + ROUND;
+    let n = shifted - ROUND;
     let r = x - n * LN2_HI - n * LN2_LO;
     let p = 1.0
         + r * (1.0
             + r * (0.5
                 + r * (1.0 / 6.0 + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0))))));
-    let scale = f32::from_bits((((n as i32) + 127) as u32) << 23);
+    // n as an integer from `shifted`'s bits (its binade has ulp 1, so the bits count n up
+    // from ROUND's): `n as i32` saturates, which compiles to a scalar compare per lane
+    let n_int = (shifted.to_bits() as i32).wrapping_sub(ROUND.to_bits() as i32);
+    let scale = f32::from_bits((n_int.wrapping_add(127) as u32) << 23);
     p * scale
 }
 
@@ -41,7 +45,8 @@ pub(crate) fn exp_f64(x: f64) -> f64 {
     const ROUND: f64 = 6_755_399_441_055_744.0;
     // `clamp` keeps NaN (`max` / `min` would turn it into a bound)
     let xc = x.clamp(-708.0, 709.0);
-    let n = (xc * std::f64::consts::LOG2_E + ROUND) - ROUND;
+    let shifted = xc * std::f64::consts::LOG2_E + ROUND;
+    let n = shifted - ROUND;
     let r = xc - n * LN2_HI - n * LN2_LO;
     // 1/k! for k = 12 down to 0, for Horner's scheme
     const COEFFS: [f64; 13] = [
@@ -60,7 +65,9 @@ pub(crate) fn exp_f64(x: f64) -> f64 {
         1.0,
     ];
     let p = COEFFS[1..].iter().fold(COEFFS[0], |p, &c| p * r + c);
-    let scale = f64::from_bits((((n as i64) + 1023) as u64) << 52);
+    // n from `shifted`'s bits, as in `exp_non_positive` (no saturating cast)
+    let n_int = (shifted.to_bits() as i64).wrapping_sub(ROUND.to_bits() as i64);
+    let scale = f64::from_bits((n_int.wrapping_add(1023) as u64) << 52);
     if x < -708.0 {
         0.0
     } else if x > 709.0 {
@@ -115,5 +122,27 @@ mod tests {
         assert_eq!(exp_f64(0.0), 1.0);
         assert_eq!(exp_f64(1e6), f64::INFINITY);
         assert!(exp_f64(f64::NAN).is_nan());
+    }
+
+    /// The exponents read from the rounded value's bits are the saturating casts' on the
+    /// whole clamped range, so both exps are bit for bit what they were with `as i32` / `as
+    /// i64` (which kept them from vectorising).
+    #[test]
+    fn exponents_from_bits_equal_the_casts() {
+        const ROUND_F32: f32 = 12_582_912.0;
+        const ROUND_F64: f64 = 6_755_399_441_055_744.0;
+        for i in 0..=400_000 {
+            let x = -87.0 * i as f32 / 400_000.0;
+            let shifted = x * std::f32::consts::LOG2_E + ROUND_F32;
+            let from_bits = (shifted.to_bits() as i32).wrapping_sub(ROUND_F32.to_bits() as i32);
+            assert_eq!(from_bits, (shifted - ROUND_F32) as i32, "f32 at x = {x}");
+            let x = -708.0 + 1417.0 * f64::from(i) / 400_000.0;
+            let shifted = x * std::f64::consts::LOG2_E + ROUND_F64;
+            let from_bits = (shifted.to_bits() as i64).wrapping_sub(ROUND_F64.to_bits() as i64);
+            assert_eq!(from_bits, (shifted - ROUND_F64) as i64, "f64 at x = {x}");
+        }
+        assert!(exp_non_positive(f32::NAN).is_nan());
+        assert_eq!(exp_non_positive(0.0), 1.0);
+        assert!(exp_non_positive(-1e6) < 1e-37);
     }
 }
