@@ -5,11 +5,13 @@
 //! device → host reads it made (`cfi2p_kernels::readback`: on a GPU, transfers); then the fine
 //! step's breakdown (each stage's forward, the masked blocks' backward against the whole) and
 //! its OT alone under autodiff at the step's size; then the training loader alone on the KITTI
-//! frames of `shared/data` (samples a second, `--only loader`; `--only fine`: the fine step alone). Each training step is timed `--runs` times
-//! after one warm-up step and reported as medians, with its cost per sample.
+//! frames of `shared/data` (samples a second, `--only loader`; `--only fine`: the fine step
+//! alone; `--only blocks`: its masked blocks + OT alone on random tokens, for short A/B runs).
+//! Each training step is timed `--runs` times after one warm-up step and reported as medians,
+//! with its cost per sample.
 //!
 //! ```sh
-//! RAYON_NUM_THREADS=2 cargo run --release -p cfi2p-train --example bench -- [--backend flex] [--train-batches 1,8] [--fine-batch 3] [--runs 3] [--only eval|train|fine|loader]
+//! RAYON_NUM_THREADS=2 cargo run --release -p cfi2p-train --example bench -- [--backend flex] [--train-batches 1,8] [--fine-batch 3] [--runs 3] [--only eval|train|fine|blocks|loader]
 //! ```
 //!
 //! Uses the parity fixtures (official random weights and the KITTI sample, ~100 candidates)
@@ -208,6 +210,9 @@ fn main() {
     if only.is_none() || only.as_deref() == Some("train") {
         bench_train(&config, &input, &device, &train_batches, runs);
     }
+    if only.as_deref() == Some("blocks") {
+        bench_fine_blocks(&config, read_weights().as_ref(), &device, runs);
+    }
     if only.is_none() || matches!(only.as_deref(), Some("train" | "fine")) {
         let fine_batch: usize = arg("--fine-batch").map_or(3, |b| b.parse().expect("fine batch"));
         if fine_batch > 0 {
@@ -318,6 +323,50 @@ fn bench_fine_train(
     println!("peak RSS after the fine step: {:.0} MiB", peak_rss_mib());
     fine_train_breakdown(&model, &batch);
     fine_ot_alone(&ad, ot_shape, config.sinkhorn_iters);
+}
+
+/// The fine step's masked blocks + OT alone (`--only blocks`), forward and backward, on
+/// random candidate tokens at the bench step's sizes (L = 303 candidates of 192 pixels, 91 %
+/// valid, and 65 points, 29 % valid): seconds a run, so that A/B comparisons of the kernels
+/// they run (attention, MLP, OT) can interleave many short runs.
+fn bench_fine_blocks(
+    config: &FineI2PConfig,
+    weights: Option<&StateDict>,
+    device: &Device,
+    runs: usize,
+) {
+    let ad = device.clone().autodiff();
+    let mut model = config.init(&ad);
+    if let Some(w) = weights {
+        load_state_dict(&mut model, w, true).expect("load");
+    }
+    let [l, m, n, d] = [303, 192, 65, config.block.embed_dim];
+    let pix = Tensor::<3>::random([l, m, d], Distribution::Normal(0.0, 1.0), &ad);
+    let pts = Tensor::<3>::random([l, n, d], Distribution::Normal(0.0, 1.0), &ad);
+    let pixel_mask = Tensor::<2>::random([l, m], Distribution::Default, &ad).lower_elem(0.911);
+    let pt_mask = Tensor::<2>::random([l, n], Distribution::Default, &ad).lower_elem(0.289);
+    let (mut t_fwd, mut t_bwd) = (Vec::new(), Vec::new());
+    for _ in 0..runs + 1 {
+        let tokens = CandidateTokens {
+            pix: pix.clone().detach().require_grad(),
+            pts: pts.clone().detach().require_grad(),
+        };
+        let t = Instant::now();
+        let (matched, _) =
+            model.match_candidates(tokens, pixel_mask.clone(), pt_mask.clone(), Tape::Off);
+        let loss = matched.fine_log_assign.mean();
+        let _ = readback::scalar(loss.clone());
+        t_fwd.push(t.elapsed().as_secs_f64());
+        let t = Instant::now();
+        let _ = loss.backward();
+        t_bwd.push(t.elapsed().as_secs_f64());
+    }
+    // the first run is the warm-up
+    let (f, b) = (median(t_fwd[1..].to_vec()), median(t_bwd[1..].to_vec()));
+    println!(
+        "fine masked blocks + OT alone (L = {l}, {m} pixels, {n} points), median of {runs}: forward {f:.3} s, backward {b:.3} s, total {:.3} s",
+        f + b
+    );
 }
 
 /// The fine stage from the coarse outputs up to its candidate tokens, the features and the
