@@ -203,6 +203,33 @@ mod tests {
         grads_agree(ours, reference, &qkv);
     }
 
+    /// 8-wide heads (the model's) over 37 keys (two of the row passes' 16-lane chunks and a
+    /// tail), against the composition: inference, and training with a dropout mask.
+    #[cfg(feature = "flex")]
+    #[test]
+    fn eight_wide_heads_equal_the_reference() {
+        let device = Device::flex().autodiff();
+        let [b, l, s, d] = [3, 5, 37, 16];
+        let qkv = [
+            Tensor::<3>::random([b, l, d], Distribution::Normal(0.0, 2.0), &device),
+            Tensor::<3>::random([b, s, d], Distribution::Normal(0.0, 2.0), &device),
+            Tensor::<3>::random([b, s, d], Distribution::Default, &device),
+        ]
+        .map(|t| t.require_grad());
+        let [q, k, v] = qkv.clone();
+        let off = DropoutConfig::new(0.0).init();
+        let plain = Device::flex();
+        let [qp, kp, vp] = qkv.clone().map(|t| t.inner().to_device(&plain));
+        let ours = host::attention_host(qp.clone(), kp.clone(), vp.clone(), 2, 0.37);
+        assert!(max_abs(ours, reference::attention(qp, kp, vp, 2, 0.37, &off)) < TOLERANCE);
+        let mask = crate::dropout::DropMask::new(0.3, 0x8);
+        let ours = train::attention_train_masked((&q, &k, &v), 2, 0.37, mask, None);
+        let reference = reference_with_mask(qkv.clone(), 2, 0.37, mask);
+        assert_eq!(ours.dims(), [b, l, d]);
+        assert!(max_abs(ours.clone(), reference.clone()) < TOLERANCE);
+        grads_agree(ours, reference, &qkv);
+    }
+
     /// `[b, n]` flags: true unless `i % 3 == 1`, and false over sample 1's tail from `n/2` (a
     /// sample with a long padded end) and over sample 2 past entry 0, or all of sample 2 when
     /// `empty_last` (the keys of a query that can read none).

@@ -2,14 +2,14 @@
 //! log-sum-exp's softmax recomputed from `K` (formed again from the couplings, frame by
 //! frame) and the kept scalings.
 //!
-//! With `u^t_i = ln a^t_i − r_i` (`r_i` the row shift of `K`), `v^t = ln b^t`, the column
-//! update `v^t_j = ln ν_j − LSE_i(C_ij + u^t_i)` has the softmax `Q_ij = K_ij a^t_i b^t_j /
-//! ν_j`, the row update `u^t_i = ln μ_i − LSE_j(C_ij + v^{t−1}_j)` has `R_ij = K_ij a^t_i
-//! b^{t−1}_j / μ_i`. Going back from `g_u = Σ_j G_ij`, `g_v = Σ_i G_ij` (the output is `C +
-//! u^T + v^T − norm`), each iteration
-//! gives `g_u ← g_u − Q·g_v`, `g_v ← −Rᵀ·g_u` and adds `−Q ⊙ g_v − R ⊙ g_u` to `dC = G`. Both
-//! products are written as `K ⊙ (a βᵀ + α bᵀ)`, accumulated over a frame's iterations and
-//! applied once per frame: one pass over `K` per iteration.
+//! With `u^t = ũ + ln a^t`, `v^t = ṽ + ln b^t` in the frame `(ũ, ṽ)` of iteration t (`K =
+//! exp(C + ũ + ṽ)`), the column update `v^t_j = ln ν_j − LSE_i(C_ij + u^t_i)` has the softmax
+//! `Q_ij = K_ij a^t_i b^t_j / ν_j`, the row update `u^t_i = ln μ_i − LSE_j(C_ij + v^{t−1}_j)`
+//! has `R_ij = K_ij a^t_i b^{t−1}_j / μ_i`. Going back from `g_u = Σ_j G_ij`, `g_v = Σ_i G_ij`
+//! (the output is `C + u^T + v^T − norm`), each iteration gives `g_u ← g_u − Q·g_v`, `g_v ←
+//! −Rᵀ·g_u` and adds `−Q ⊙ g_v − R ⊙ g_u` to `dC = G`. Both products are written as `K ⊙ (a
+//! βᵀ + α bᵀ)`, accumulated over a frame's iterations and applied once per frame: one pass
+//! over `K` per iteration.
 
 use std::sync::Arc;
 

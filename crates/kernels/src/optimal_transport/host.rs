@@ -97,7 +97,7 @@ impl ScaledItem {
         }
     }
 
-    /// The frame of iteration `t` (1-based) and its index.
+    /// The index of the frame iteration `t` (1-based) runs in.
     pub(super) fn frame_of(&self, t: usize) -> usize {
         self.frames.iter().rposition(|f| f.start <= t).expect("a frame from iteration 1 on")
     }
@@ -249,9 +249,10 @@ fn lse_sum(row: &[f64], shift: &[f64], h: f64) -> f64 {
 /// range: `c` (`[m+1, n+1]`, the couplings with the dustbins), `u` (`[T, m+1]`) and `v`
 /// (`[T+1, n+1]`, `v^0 = 0`) the potentials of every iteration, `u^t_i = ln μ_i − LSE_j(C_ij +
 /// v^{t−1}_j)`, `v^t_j = ln ν_j − LSE_i(C_ij + u^t_i)`, and `out = C + u^T + v^T + ln(m+n)`
-/// (the same as [`forward_item`]'s, `u = ũ + ln a`, `v = ṽ + ln b`). Each log-sum-exp is scaled by
-/// the previous iteration's potential, under which every entry is a plan entry (≤ 1), so it
-/// costs one exp per entry. False when a potential is not finite (NaN or ±inf scores).
+/// (the same as [`forward_item`]'s, `u = ũ + ln a`, `v = ṽ + ln b`). Each log-sum-exp is
+/// scaled by the previous iteration's potential, under which every entry is a plan entry
+/// (≤ 1), so it costs one exp per entry. False when a potential is not finite (NaN or ±inf
+/// scores).
 #[multiversion(targets("x86_64+avx512f+avx2+fma", "x86_64+avx2+fma", "aarch64+neon"))]
 pub(super) fn forward_item_log(
     src: &[f32],
