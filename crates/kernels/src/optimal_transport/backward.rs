@@ -79,7 +79,8 @@ fn backward_item(
     let (m1, n1) = (m + 1, n + 1);
     let ScaledItem { c, frames, a, b } = item;
     let (mut gu, mut gv) = output_sums(g, [m1, n1]);
-    let mut frame = item.frame_of(iters);
+    // the last iteration runs in the newest frame
+    let mut frame = frames.len() - 1;
     let mut k = vec![0f64; m1 * n1];
     kernel_matrix(c, &frames[frame], &mut k);
     // Σ_t (Q ⊙ g_v + R ⊙ g_u) of the frames left behind, and the current frame's without K

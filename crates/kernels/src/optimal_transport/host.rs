@@ -96,11 +96,6 @@ impl ScaledItem {
             b: vec![0f64; (iters + 1) * n1],
         }
     }
-
-    /// The index of the frame iteration `t` (1-based) runs in.
-    pub(super) fn frame_of(&self, t: usize) -> usize {
-        self.frames.iter().rposition(|f| f.start <= t).expect("a frame from iteration 1 on")
-    }
 }
 
 /// `K = exp(C + u + v)` of a frame (`[m+1, n+1]`), with the vectorised exp (0 below e^−708:

@@ -123,11 +123,32 @@ mod tests {
             .require_grad()
     }
 
+    /// The gradients of `scores` and `alpha` through `ours` and through `other` under a loss
+    /// that weighs every entry differently (as the NLL on W^c does) agree within `tol`
+    /// (relative to the largest).
+    #[cfg(feature = "flex")]
+    fn gradients_agree(
+        (ours, other): (Tensor<3>, Tensor<3>),
+        (scores, alpha): (&Tensor<3>, &Tensor<1>),
+        tol: f32,
+        what: &str,
+    ) {
+        use crate::testing::rel_diff;
+        let w = Tensor::<3>::random(ours.dims(), Distribution::Default, &ours.device());
+        let g_ours = (ours * w.clone()).sum().backward();
+        let g_other = (other * w).sum().backward();
+        let (ds, ds_other) = (scores.grad(&g_ours).unwrap(), scores.grad(&g_other).unwrap());
+        let diff = rel_diff(ds, ds_other);
+        assert!(diff < tol, "{what}: scores {diff}");
+        let (da, da_other) = (alpha.grad(&g_ours).unwrap(), alpha.grad(&g_other).unwrap());
+        let diff = rel_diff(da, da_other);
+        assert!(diff < tol, "{what}: slack {diff}");
+    }
+
     #[cfg(feature = "flex")]
     #[test]
     fn training_kernel_matches_the_reference_in_values_and_gradients() {
         use super::reference::log_optimal_transport_tensor;
-        use crate::testing::rel_diff;
         let device = Device::flex().autodiff();
         let [b, m, n] = [3, 9, 6];
         for iters in [1, 3, 50] {
@@ -141,14 +162,8 @@ mod tests {
                 &reference.clone().exp().into_data(),
                 Tolerance::absolute(1e-5),
             );
-            // a loss that weighs every entry differently, as the NLL on W^c does
-            let w = Tensor::<3>::random([b, m + 1, n + 1], Distribution::Default, &device);
-            let g_ours = (ours * w.clone()).sum().backward();
-            let g_ref = (reference * w).sum().backward();
-            let (ds, ds_ref) = (scores.grad(&g_ours).unwrap(), scores.grad(&g_ref).unwrap());
-            assert!(rel_diff(ds, ds_ref) < TRAIN_GRAD_TOL, "{iters} iterations: scores");
-            let (da, da_ref) = (alpha.grad(&g_ours).unwrap(), alpha.grad(&g_ref).unwrap());
-            assert!(rel_diff(da, da_ref) < TRAIN_GRAD_TOL, "{iters} iterations: slack");
+            let what = format!("{iters} iterations");
+            gradients_agree((ours, reference), (&scores, &alpha), TRAIN_GRAD_TOL, &what);
         }
     }
 
@@ -160,7 +175,6 @@ mod tests {
     #[cfg(feature = "flex")]
     #[test]
     fn log_domain_iterations_match_the_scaled_ones_in_values_and_gradients() {
-        use crate::testing::rel_diff;
         let device = Device::flex().autodiff();
         let [b, m, n] = [3, 11, 7];
         for iters in [1, 4, 60] {
@@ -173,13 +187,8 @@ mod tests {
                 &scaled.clone().into_data(),
                 Tolerance::absolute(1e-4).set_relative(1e-6),
             );
-            let w = Tensor::<3>::random([b, m + 1, n + 1], Distribution::Default, &device);
-            let g_log = (log * w.clone()).sum().backward();
-            let g_scaled = (scaled * w).sum().backward();
-            let (ds, ds_scaled) = (scores.grad(&g_log).unwrap(), scores.grad(&g_scaled).unwrap());
-            assert!(rel_diff(ds, ds_scaled) < DOMAINS_TOL, "{iters} iterations: scores");
-            let (da, da_scaled) = (alpha.grad(&g_log).unwrap(), alpha.grad(&g_scaled).unwrap());
-            assert!(rel_diff(da, da_scaled) < DOMAINS_TOL, "{iters} iterations: slack");
+            let what = format!("{iters} iterations");
+            gradients_agree((log, scaled), (&scores, &alpha), DOMAINS_TOL, &what);
         }
     }
 
@@ -207,7 +216,6 @@ mod tests {
     #[cfg(feature = "flex")]
     #[test]
     fn rows_far_apart_stay_in_the_exp_domain_and_match_the_log_domain() {
-        use crate::testing::rel_diff;
         let device = Device::flex().autodiff();
         let [b, m, n] = [3, 11, 7];
         let offsets: Vec<f32> = (0..m).map(|i| 600.0 * i as f32).collect();
@@ -224,13 +232,7 @@ mod tests {
             &scaled.clone().into_data(),
             Tolerance::absolute(1e-3).set_relative(1e-6),
         );
-        let w = Tensor::<3>::random([b, m + 1, n + 1], Distribution::Default, &device);
-        let g_log = (log * w.clone()).sum().backward();
-        let g_scaled = (scaled * w).sum().backward();
-        let (ds, ds_scaled) = (scores.grad(&g_log).unwrap(), scores.grad(&g_scaled).unwrap());
-        assert!(rel_diff(ds, ds_scaled) < DOMAINS_TOL, "scores");
-        let (da, da_scaled) = (alpha.grad(&g_log).unwrap(), alpha.grad(&g_scaled).unwrap());
-        assert!(rel_diff(da, da_scaled) < DOMAINS_TOL, "slack");
+        gradients_agree((log, scaled), (&scores, &alpha), DOMAINS_TOL, "rows far apart");
     }
 
     /// The reference's f32 log-sum-exps on scores of magnitude ~1000: each carries ~1e-4
@@ -248,7 +250,6 @@ mod tests {
     #[test]
     fn scalings_beyond_their_range_are_absorbed_and_match_the_log_domain_and_the_reference() {
         use super::reference::log_optimal_transport_tensor;
-        use crate::testing::rel_diff;
         let device = Device::flex().autodiff();
         // every row prefers the last column, 1000 above the others (and the dustbin): the
         // rows cannot all be served by it and push their scalings up ~m-fold an iteration,
@@ -274,18 +275,11 @@ mod tests {
         let reference = log_optimal_transport_tensor(scores.clone(), alpha.clone(), iters);
         let (p, p_ref) = (ours.clone().exp(), reference.clone().exp());
         p.into_data().assert_approx_eq::<f32>(&p_ref.into_data(), Tolerance::absolute(1e-3));
-        let w = Tensor::<3>::random([b, m + 1, n + 1], Distribution::Default, &device);
-        let g = (ours * w.clone()).sum().backward();
-        let g_log = (log * w.clone()).sum().backward();
-        let g_ref = (reference * w).sum().backward();
-        let ds = scores.grad(&g).unwrap();
-        let (ds_log, ds_ref) = (scores.grad(&g_log).unwrap(), scores.grad(&g_ref).unwrap());
-        assert!(rel_diff(ds.clone(), ds_log) < ABSORBED_TOL, "scores, against the log domain");
-        assert!(rel_diff(ds, ds_ref) < WIDE_SPAN_TOL, "scores, against the reference");
-        let da = alpha.grad(&g).unwrap();
-        let (da_log, da_ref) = (alpha.grad(&g_log).unwrap(), alpha.grad(&g_ref).unwrap());
-        assert!(rel_diff(da.clone(), da_log) < ABSORBED_TOL, "slack, against the log domain");
-        assert!(rel_diff(da, da_ref) < WIDE_SPAN_TOL, "slack, against the reference");
+        let inputs = (&scores, &alpha);
+        gradients_agree((ours, log), inputs, ABSORBED_TOL, "against the log domain");
+        // a backward consumes its graph: the kernel again for the second comparison
+        let ours = log_optimal_transport(scores.clone(), alpha.clone(), iters);
+        gradients_agree((ours, reference), inputs, WIDE_SPAN_TOL, "against the reference");
     }
 
     #[cfg(feature = "flex")]
